@@ -1,0 +1,44 @@
+"""High-level entry points used by the command line and the notebooks."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from . import build as _build
+from . import metrics as _metrics
+from . import ppf as _ppf
+from . import references as R
+from . import rollout as RO
+from .io import atomic_savez
+
+
+def simulate(cfg, controller: str | None = None):
+    """Build and run one rollout. Returns (Built, trajectory as numpy, wall seconds incl. compile)."""
+    b = _build.build(cfg, controller)
+    f = RO.make_rollout(b.scenario, unroll=cfg["run"]["unroll"])
+    t0 = time.perf_counter()
+    traj = jax.block_until_ready(f(b.params))
+    wall = time.perf_counter() - t0
+    return b, jax.tree_util.tree_map(np.asarray, traj), wall
+
+
+def run_metrics(cfg, b, traj):
+    p = b.params
+    e0 = np.asarray(p.q0) - np.asarray(R.derivatives(p.ref, np.asarray(0.0, p.q0.dtype))[0])
+    d_lo, d_hi = (np.asarray(x) for x in _ppf.bounds_from_initial_error(p.ppf, e0))
+    return _metrics.compute(traj, b.theta, cfg["run"]["dt"], b.Tf_bound, d_lo, d_hi, np.asarray(p.ppf.chi_inf),
+                            learns=b.scenario.controller.learns)
+
+
+def trajectory_arrays(b, traj) -> dict:
+    r = traj.record
+    return dict(t=r.t, q=r.q, qd=r.qd, q_d=r.q_d, qd_d=r.qd_d, tau=r.tau, theta_hat=r.theta_hat,
+                theta=b.theta, lower=r.lower, upper=r.upper, lambda_min=r.lambda_min,
+                learns=np.asarray(b.scenario.controller.learns))
+
+
+def save_trajectory(path: Path, arrs: dict) -> None:
+    atomic_savez(path, **arrs)

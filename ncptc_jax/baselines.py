@@ -1,0 +1,300 @@
+"""The paper's baselines and the classics, behind the same controller interface as NCLPTC.
+
+The papers of FTSMPPC [37], FTSMC [39] and GCLFTC [19] are not available; each is a
+*reconstruction* from the standard published form of its family (docs/baselines.md gives
+the equations and every assumption). All share these pieces:
+
+  sig^p(x) = |x|^p sgn(x), smoothed inside |x| < delta as delta^(p-1) x (nonsingular,
+  continuous, bounded slope) for the fractional powers;  reference velocity qd_r(t, q) and
+  qdd_r by one jvp (no acceleration);  the regressor Y(q, qd, qd_r, qdd_r).
+
+* FTSMC    qd_r = qd_d - Ka sig^r(e) - Kb sig^p_delta(e),  s = qd - qd_r,
+           tau = Y theta_nom - Lambda (Kc s + k sig^sigma(s) + k sat(s/delta)).
+* FTSMPPC  the same surface on the transformed error zeta (this paper's PPF and transform):
+           qd_r = qd_d - alpha e - (K1 sig^r(zeta) + K2 sig^p_delta(zeta))/beta,
+           tau = Y theta_nom - Lambda (K0 sigma + k sig^sigma(sigma) + k sat(sigma/delta)).
+* GCLFTC   FTSMC's surface; composite learning with fixed-time rates:
+           theta' = Gamma [ c (k1 + k2 V_eps) Theta^T Gamma eps - Y^T s ] (implicit step as NCLPTC),
+           tau = Y theta_hat - (k1 + k2 V_s + k0) Lambda s.
+* Slotine-Li   qd_r = qd_d - Lambda_e e, s = qd - qd_r, tau = Y theta_hat - KD Lambda s,
+               theta' = -Gamma Y^T s.
+* Composite learning (Pan & Yu)  Slotine-Li + kappa (N_bar - Theta_bar theta_hat) in the
+               update (linear prediction error, exponential convergence under IE), with an
+               implicit step in the data term.
+
+theta_nom is the nominal parameter vector (order of magnitude) that model-based baselines
+use as their fixed model; Lambda is the nominal diagonal inertia shared with NCLPTC.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import learning as L
+from . import references as R
+from ._numerics import safe_pow_abs, sat
+from .controller import StepInfo
+from .ppf import PPFParams, bounds_from_initial_error, transform
+
+
+def sig(x, p):
+    """|x|^p sgn(x) (p >= 1 here: smooth)."""
+    return safe_pow_abs(x, p) * jnp.sign(x)
+
+
+def sig_smooth(x, p, delta):
+    """Nonsingular |x|^p sgn(x) for p in (0, 1): delta^(p-1) x inside |x| < delta."""
+    inside = jnp.abs(x) < delta
+    outer = safe_pow_abs(jnp.where(inside, delta, x), p) * jnp.sign(jnp.where(inside, 1.0, x))
+    return jnp.where(inside, delta ** (p - 1.0) * x, outer)
+
+
+def _jvp_ref(fn, t, q, qd):
+    """(qd_r, qdd_r, aux) for qd_r = fn(t, q) -> (qd_r, aux)."""
+    t = jnp.asarray(t, q.dtype)
+    return jax.jvp(fn, (t, q), (jnp.ones_like(t), qd), has_aux=True)
+
+
+def _implicit_data_step(Gamma, theta_b, Theta_bar, N_bar, c, quadratic: bool):
+    """Proximal step of the data term of a composite law (see learning.composite_update):
+    quadratic=True for a Theta^T Gamma eps term (weights 1/(1 + c s^2)),
+    False for a linear eps term (weights 1/(1 + c s))."""
+    rg = jnp.sqrt(Gamma)
+    S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
+    s, U = jnp.linalg.eigh(S)
+    s = jnp.maximum(s, 0.0)
+    z = U.T @ (theta_b / rg)
+    nz = U.T @ (rg * N_bar)
+    if quadratic:
+        w = 1.0 / (1.0 + c * s**2)
+        z = w * z + c * s * w * nz
+    else:  # z' = kappa (G^1/2 N - S z) in z = G^-1/2 theta
+        w = 1.0 / (1.0 + c * s)
+        z = w * (z + c * nz)
+    return rg * (U @ z)
+
+
+# ----------------------------------------------------------------------------- learning core
+class CLState(NamedTuple):
+    theta_hat: jax.Array
+    filt: L.FilterState
+    exc: L.ExcitationState
+
+
+def _cl_init(arm, blocks, theta0, q0, qd0):
+    return CLState(theta0, L.filter_init(arm, q0, qd0), L.excitation_init(arm.m, blocks, q0.dtype))
+
+
+def _cl_data(ctrl, lg, st: CLState, t, q, qd):
+    Y1, Y2 = L.split_regressor(ctrl.arm, q, qd)
+    filt = L.filter_advance(lg.a, ctrl.dt, st.filt, Y1, Y2)
+    Wf = L.filtered_regressor(lg.a, filt, Y1)
+    exc = L.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True)
+    return filt, exc
+
+
+# ----------------------------------------------------------------------------- FTSMC
+class FTSMCGains(NamedTuple):
+    p: jax.Array
+    r: jax.Array
+    k: jax.Array
+    delta: jax.Array
+    sigma: jax.Array
+    Ka: jax.Array
+    Kb: jax.Array
+    Kc: jax.Array
+    Lambda: jax.Array
+    theta_nom: jax.Array
+    tau_max: jax.Array
+
+
+class ModelFreeState(NamedTuple):
+    theta_hat: jax.Array  # the fixed nominal model (reported as the estimate)
+
+
+@dataclasses.dataclass(frozen=True)
+class FTSMC:
+    arm: Any
+    dt: float
+    name: str = "ftsmc"
+    learns: bool = False
+
+    def init(self, g, t0, q0, qd0, ref):
+        return ModelFreeState(g.theta_nom)
+
+    def step(self, g: FTSMCGains, st, t, q, qd, ref):
+        def qdr(tt, qq):
+            q_d, qd_d, _ = R.derivatives(ref, tt)
+            e = qq - q_d
+            return qd_d - g.Ka * sig(e, g.r) - g.Kb * sig_smooth(e, g.p, g.delta), e
+
+        qd_r, qdd_r, _ = _jvp_ref(qdr, t, q, qd)
+        s = qd - qd_r
+        Y = self.arm.regressor(q, qd, qd_r, qdd_r)
+        fb = g.Kc * s + g.k * sig(s, g.sigma) + g.k * sat(s / g.delta)
+        tau = jnp.clip(Y @ g.theta_nom - g.Lambda * fb, -g.tau_max, g.tau_max)
+        return tau, st, StepInfo(g.theta_nom, jnp.zeros((), q.dtype), jnp.asarray(jnp.inf, q.dtype))
+
+
+# ----------------------------------------------------------------------------- FTSMPPC
+class FTSMPPCGains(NamedTuple):
+    ppf: PPFParams
+    r: jax.Array
+    p: jax.Array
+    k: jax.Array
+    sigma: jax.Array
+    delta: jax.Array
+    K0: jax.Array
+    K1: jax.Array
+    K2: jax.Array
+    Lambda: jax.Array
+    theta_nom: jax.Array
+    tau_max: jax.Array
+
+
+class PPCState(NamedTuple):
+    theta_hat: jax.Array
+    d_lo: jax.Array
+    d_hi: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class FTSMPPC:
+    arm: Any
+    dt: float
+    name: str = "ftsmppc"
+    learns: bool = False
+
+    def init(self, g, t0, q0, qd0, ref):
+        q_d, _, _ = R.derivatives(ref, t0)
+        d_lo, d_hi = bounds_from_initial_error(g.ppf, q0 - q_d)
+        return PPCState(g.theta_nom, d_lo, d_hi)
+
+    def step(self, g: FTSMPPCGains, st, t, q, qd, ref):
+        def qdr(tt, qq):
+            q_d, qd_d, _ = R.derivatives(ref, tt)
+            e = qq - q_d
+            tr = transform(g.ppf, st.d_lo, st.d_hi, tt, e)
+            z = tr.zeta
+            return qd_d - tr.alpha * e - (g.K1 * sig(z, g.r) + g.K2 * sig_smooth(z, g.p, g.delta)) / tr.beta, e
+
+        qd_r, qdd_r, _ = _jvp_ref(qdr, t, q, qd)
+        sg = qd - qd_r
+        Y = self.arm.regressor(q, qd, qd_r, qdd_r)
+        fb = g.K0 * sg + g.k * sig(sg, g.sigma) + g.k * sat(sg / g.delta)
+        tau = jnp.clip(Y @ g.theta_nom - g.Lambda * fb, -g.tau_max, g.tau_max)
+        return tau, st, StepInfo(g.theta_nom, jnp.zeros((), q.dtype), jnp.asarray(jnp.inf, q.dtype))
+
+
+# ----------------------------------------------------------------------------- GCLFTC
+class GCLFTCGains(NamedTuple):
+    p: jax.Array
+    r: jax.Array
+    delta: jax.Array
+    Ka: jax.Array
+    Kb: jax.Array
+    k1: jax.Array
+    k2: jax.Array
+    k0: jax.Array
+    Gamma_s: jax.Array
+    Lambda: jax.Array
+    kappa_cap: jax.Array
+    eps_gain: jax.Array
+    theta_hat0: jax.Array
+    tau_max: jax.Array
+    learn: L.LearningGains
+
+
+@dataclasses.dataclass(frozen=True)
+class GCLFTC:
+    arm: Any
+    dt: float
+    t_d: float = 1.2
+    blocks: int = 12
+    freeze: str = "fixed"
+    name: str = "gclftc"
+    learns: bool = True
+
+    @property
+    def block_steps(self):
+        return max(1, int(round(self.t_d / (self.blocks * self.dt))))
+
+    def init(self, g, t0, q0, qd0, ref):
+        return _cl_init(self.arm, self.blocks, g.theta_hat0, q0, qd0)
+
+    def step(self, g: GCLFTCGains, st: CLState, t, q, qd, ref):
+        def qdr(tt, qq):
+            q_d, qd_d, _ = R.derivatives(ref, tt)
+            e = qq - q_d
+            return qd_d - g.Ka * sig(e, g.r) - g.Kb * sig_smooth(e, g.p, g.delta), e
+
+        qd_r, qdd_r, _ = _jvp_ref(qdr, t, q, qd)
+        s = qd - qd_r
+        Y = self.arm.regressor(q, qd, qd_r, qdd_r)
+        filt, exc = _cl_data(self, g.learn, st, t, q, qd)
+        eps = exc.N_bar - exc.Theta_bar @ st.theta_hat
+        V = 0.5 * jnp.sum(eps**2 / g.learn.Gamma)
+        c = self.dt * g.eps_gain * (g.k1 + g.k2 * V)
+        b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
+        theta = L.project(g.learn, _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, c, True))
+        Vs = 0.5 * s**2 / g.Gamma_s
+        kap = jnp.minimum(g.k1 + g.k2 * Vs, g.kappa_cap / self.dt) + g.k0
+        tau = jnp.clip(Y @ theta - kap * g.Lambda * s, -g.tau_max, g.tau_max)
+        filt = L.filter_commit(filt, tau)
+        return tau, CLState(theta, filt, exc), StepInfo(theta, exc.lam_bar, exc.ie_time)
+
+
+# ----------------------------------------------------------------------------- Slotine-Li and composite learning
+class SlotineLiGains(NamedTuple):
+    Lambda_e: jax.Array
+    KD: jax.Array
+    Lambda: jax.Array
+    theta_hat0: jax.Array
+    tau_max: jax.Array
+    kappa: jax.Array  # data-term gain (composite learning only; 0 gives Slotine-Li)
+    learn: L.LearningGains
+
+
+@dataclasses.dataclass(frozen=True)
+class SlotineLi:
+    """Slotine-Li adaptive control; with composite=True, Pan & Yu's composite learning."""
+
+    arm: Any
+    dt: float
+    composite: bool = False
+    t_d: float = 1.2
+    blocks: int = 12
+    freeze: str = "fixed"
+    name: str = "slotine_li"
+    learns: bool = True
+
+    @property
+    def block_steps(self):
+        return max(1, int(round(self.t_d / (self.blocks * self.dt))))
+
+    def init(self, g, t0, q0, qd0, ref):
+        return _cl_init(self.arm, self.blocks, g.theta_hat0, q0, qd0)
+
+    def step(self, g: SlotineLiGains, st: CLState, t, q, qd, ref):
+        def qdr(tt, qq):
+            q_d, qd_d, _ = R.derivatives(ref, tt)
+            e = qq - q_d
+            return qd_d - g.Lambda_e * e, e
+
+        qd_r, qdd_r, _ = _jvp_ref(qdr, t, q, qd)
+        s = qd - qd_r
+        Y = self.arm.regressor(q, qd, qd_r, qdd_r)
+        b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
+        if self.composite:
+            filt, exc = _cl_data(self, g.learn, st, t, q, qd)
+            theta = _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, self.dt * g.kappa, False)
+        else:
+            filt, exc = st.filt, st.exc
+            theta = b
+        theta = L.project(g.learn, theta)
+        tau = jnp.clip(Y @ theta - g.KD * g.Lambda * s, -g.tau_max, g.tau_max)
+        filt = L.filter_commit(filt, tau)
+        return tau, CLState(theta, filt, exc), StepInfo(theta, exc.lam_bar, exc.ie_time)

@@ -1,0 +1,203 @@
+"""From a validated config to a runnable (Scenario, RolloutParams): the only place where
+config fields become arrays. Everything numeric ends up as a traced leaf of RolloutParams;
+only structure (n, m, dt, steps, options) goes into the static Scenario."""
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import baselines as B
+from . import learning as L
+from . import nclptc as NC
+from . import plants as P
+from . import references as R
+from . import rollout as RO
+from . import two_link as TL
+from .ppf import PPFParams
+from .sliding import NFPTSMGains, omega_bound
+
+CONTROLLERS = ("nclptc", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning")
+
+
+class Built(NamedTuple):
+    scenario: RO.Scenario
+    params: RO.RolloutParams
+    arm: Any
+    theta: np.ndarray  # true parameters, (m,)
+    param_names: tuple
+    dtype: Any
+    Tf_bound: float
+
+
+def setup_dtype(cfg) -> Any:
+    if cfg["run"]["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    return jnp.float32
+
+
+def make_arm(cfg):
+    """(arm, theta_true (m,) float64, plant)."""
+    a = cfg["arm"]
+    if a["kind"] == "two_link":
+        phys = TL.TwoLinkPhysical(a["m1"], a["m2"], a["l1"], a["l2"], a["lc1"], a["lc2"], a["I1"], a["I2"],
+                                  a["f1"], a["f2"], a["g"])
+        arm = TL.TwoLinkArm(l1=a["l1"], l2=a["l2"])
+        theta = TL.theta_from_physical(phys)
+        return arm, theta, phys
+    from .mjcf import load_arm
+
+    arm = load_arm(a["model"])
+    return arm, np.asarray(arm.theta_base), None
+
+
+def one_sig_fig(x):
+    """Round each entry to one significant figure (the 'order of magnitude' a user knows)."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.zeros_like(x)
+    nz = np.abs(x) > 1e-12
+    e = np.floor(np.log10(np.abs(x[nz])))
+    out[nz] = np.round(x[nz] / 10**e) * 10**e
+    return out
+
+
+def make_reference(cfg, dtype):
+    r = cfg["reference"]
+    f = lambda v: jnp.asarray(v, dtype)
+    if r["kind"] == "steps":
+        return R.StepReference(f(r["times"]), f(r["levels"]), f(r["wn"]))
+    if r["kind"] == "circle":
+        a = cfg["arm"]
+        return R.CircleReference(f(r["center"]), f(r["radius"]), f(2 * math.pi / r["period"]), f(r["phase"]),
+                                 f(a["l1"]), f(a["l2"]), f(r["elbow"]))
+    return R.SinesReference(f(r["offset"]), f(r["amp"]), f(r["freq"]), f(r["phases"]))
+
+
+def make_ppf(cfg, dtype):
+    p = cfg["ppf"]
+    return PPFParams(*(jnp.asarray(p[k], dtype) for k in ("chi0", "chi_inf", "l", "T", "vartheta")))
+
+
+def learning_gains(cfg, scale, dtype, m):
+    lc = cfg["learning"]
+    f = lambda v: jnp.asarray(v, dtype)
+    if lc["Gamma_scaling"] == "nominal_squared":
+        Gamma = lc["Gamma"] * scale**2
+    else:
+        Gamma = lc["Gamma"] * np.ones(m)
+    upper = lc["box"] * np.maximum(scale, 1e-6)
+    lower = np.zeros(m) if lc["lower"] == "zero" else -upper
+    nc = cfg["nclptc"]
+    Tc = nc["Tc"] if nc["Tc"] is not None else 0.8
+    eta = nc["eta"] if nc["eta"] is not None else 0.5
+    return L.LearningGains(f(Gamma), f(lc["a"]), f(lc["T_e"]), f(lc["sigma"]), f(scale), f(lower), f(upper),
+                           f(Tc), f(eta), f(lc["v_floor"]), f(lc["eps_gain"]))
+
+
+def theta_hat0(cfg, theta_true, m):
+    th0 = cfg["learning"]["theta_hat0"]
+    scale = cfg["faults"]["theta_hat0_scale"]
+    if th0 is not None and len(th0):
+        if len(th0) != m:
+            from .config import ConfigError
+
+            raise ConfigError("learning.theta_hat0", f"must have {m} values, got {len(th0)}")
+        return np.asarray(th0)
+    return scale * np.asarray(theta_true)  # 0 by default (the paper); a model-mismatch fault otherwise
+
+
+def make_controller(name, cfg, arm, theta_true, dtype):
+    """(controller, gains) for one of CONTROLLERS."""
+    n, m, dt = arm.n, arm.m, cfg["run"]["dt"]
+    f = lambda v: jnp.asarray(v, dtype)
+    cc = cfg["controller"]
+    nom = cc["theta_nominal"]
+    scale = np.asarray(nom) if nom is not None and len(nom) else one_sig_fig(np.abs(theta_true))
+    scale = np.where(np.abs(scale) > 0, np.abs(scale), 1e-3)
+    Lam, tau_max = f(cc["Lambda"]), f(cc["tau_max"])
+    lc = cfg["learning"]
+    theta0 = f(theta_hat0(cfg, theta_true, m)) if lc["Gamma"] is not None else f(np.zeros(m))
+    if name == "nclptc":
+        g = cfg["nclptc"]
+        k, lam, mu = g["k"], g["lam"], g["mu"]
+        bound = np.asarray(omega_bound(k, lam, mu))
+        omega = np.where(g["omega"] > 0, g["omega"], g["omega_factor"] * bound)
+        smc = NFPTSMGains(f(k), f(lam), f(mu), f(omega), f(g["Ts"]), f(g["delta"]))
+        gains = NC.NCLPTCGains(make_ppf(cfg, dtype), smc, f(g["Tc"]), f(g["eta"]), f(g["Gamma_s"]), Lam, f(g["k0"]),
+                               f(g["K_r"]), f(g["delta_r"]), f(g["kappa_cap"]), tau_max, theta0,
+                               learning_gains(cfg, scale, dtype, m))
+        ctrl = NC.NCLPTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], switch=g["switch"], learning_step=lc["step"],
+                         freeze=lc["freeze"], learn=lc["learn"], monitor=lc["monitor"])
+        return ctrl, gains
+    if name == "ftsmc":
+        g = cfg["ftsmc"]
+        gains = B.FTSMCGains(f(g["p"]), f(g["r"]), f(g["k"]), f(g["delta"]), f(g["sigma"]), f(g["Ka"]), f(g["Kb"]),
+                             f(g["Kc"]), Lam, f(scale), tau_max)
+        return B.FTSMC(arm, dt), gains
+    if name == "ftsmppc":
+        g = cfg["ftsmppc"]
+        gains = B.FTSMPPCGains(make_ppf(cfg, dtype), f(g["r"]), f(g["p"]), f(g["k"]), f(g["sigma"]), f(g["delta"]),
+                               f(g["K0"]), f(g["K1"]), f(g["K2"]), Lam, f(scale), tau_max)
+        return B.FTSMPPC(arm, dt), gains
+    lg = learning_gains(cfg, scale, dtype, m)
+    nc = cfg["nclptc"]
+    k0 = nc["k0"] if nc["k0"] is not None else np.full(n, 100.0)
+    if name == "gclftc":
+        g = cfg["gclftc"]
+        gains = B.GCLFTCGains(f(g["p"]), f(g["r"]), f(cfg["ftsmc"]["delta"]), f(g["Ka"]), f(g["Kb"]), f(g["k1"]),
+                              f(g["k2"]), f(k0), f(np.ones(n)), Lam, f(nc["kappa_cap"]), f(g["eps_gain"]), theta0,
+                              tau_max, lg)
+        return B.GCLFTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"]), gains
+    key = "slotine_li" if name == "slotine_li" else "composite_learning"
+    g = cfg[key]
+    lg = lg._replace(Gamma=f(g["Gamma"] * scale**2))
+    kappa = g.get("kappa", 0.0) if name == "composite_learning" else 0.0
+    gains = B.SlotineLiGains(f(g["Lambda_e"]), f(g["KD"]), Lam, theta0, tau_max, f(kappa), lg)
+    ctrl = B.SlotineLi(arm, dt, composite=(name == "composite_learning"), t_d=lc["t_d"], blocks=lc["blocks"],
+                       freeze=lc["freeze"], name=name)
+    return ctrl, gains
+
+
+def make_plant(cfg, arm, phys, dtype):
+    """(plant, params) for the closed form (params = theta) or MJX (params = mjx.Model)."""
+    if cfg["plant"]["kind"] == "closed_form":
+        return P.ClosedFormPlant(arm, cfg["plant"]["integrator"]), None
+    from .mjcf import mjx_plant
+
+    return mjx_plant(arm, cfg, phys, dtype)
+
+
+def build(cfg, controller: str | None = None) -> Built:
+    dtype = setup_dtype(cfg)
+    name = controller or cfg["controller"]["name"]
+    arm, theta_true, phys = make_arm(cfg)
+    ctrl, gains = make_controller(name, cfg, arm, theta_true, dtype)
+    plant, plant_params = make_plant(cfg, arm, phys, dtype)
+    if plant_params is None:
+        plant_params = jnp.asarray(theta_true, dtype)
+        after = plant_params * cfg["faults"]["payload_scale"]
+    else:
+        after = plant_params
+    run = cfg["run"]
+    steps = int(round(run["horizon"] / run["dt"]))
+    scn = RO.Scenario(plant, ctrl, run["dt"], steps, run["record_every"], cfg["faults"]["delay_steps"])
+    ref = make_reference(cfg, dtype)
+    q_d0 = np.asarray(R.derivatives(ref, jnp.asarray(0.0, dtype))[0])
+    q0 = jnp.asarray(q_d0 + cfg["initial"]["e0"], dtype)
+    qd0 = jnp.asarray(cfg["initial"]["qd0"], dtype)
+    fc = cfg["faults"]
+    f = lambda v: jnp.asarray(v, dtype)
+    faults = RO.Faults(f(fc["d_amp"]), f(fc["d_freq"]), f(fc["d_phase"]), f(fc["d_bias"]), f(fc["noise_q"]),
+                       f(fc["noise_qd"]), f(fc["plant_tau_max"]), f(fc["payload_time"]))
+    params = RO.RolloutParams(gains, plant_params, after, ref, q0, qd0, make_ppf(cfg, dtype), faults,
+                              jax.random.PRNGKey(run["seed"]))
+    nc = cfg["nclptc"]
+    Ts = float(np.max(nc["Ts"])) if nc["Ts"] is not None else float("nan")
+    Tc = float(nc["Tc"]) if nc["Tc"] is not None else float("nan")
+    T_e = float(cfg["learning"]["T_e"]) if cfg["learning"]["T_e"] is not None else float("nan")
+    names = getattr(arm, "param_names", tuple(f"theta{i + 1}" for i in range(arm.m)))
+    return Built(scn, params, arm, np.asarray(theta_true), names, dtype, Ts + Tc + T_e)

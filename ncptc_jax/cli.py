@@ -1,0 +1,123 @@
+"""Command line: `ncptc run | compare | validate | tune | bench`.
+
+Config errors print one line `config error: FIELD: message` and exit with code 2 before
+anything is compiled. Results are written atomically.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _load(path):
+    from .config import load
+
+    return load(path)
+
+
+def cmd_validate(args):
+    cfg = _load(args.config)
+    print(f"{args.config}: ok (n = {cfg['n']}, controller = {cfg['controller']['name']}, "
+          f"{int(round(cfg['run']['horizon'] / cfg['run']['dt']))} steps)")
+    return 0
+
+
+def cmd_run(args):
+    cfg = _load(args.config)
+    from . import api
+    from .figures import run_figures
+    from .io import atomic_write_json
+
+    out = Path(args.out)
+    name = args.controller or cfg["controller"]["name"]
+    b, traj, wall = api.simulate(cfg, name)
+    met = api.run_metrics(cfg, b, traj)
+    met["controller"] = name
+    met["wall_time_s"] = wall
+    arrs = api.trajectory_arrays(b, traj)
+    api.save_trajectory(out / "trajectory.npz", arrs)
+    if not args.no_figures:
+        run_figures(arrs, out / "figures", b.param_names, title=name)
+    atomic_write_json(out / "metrics.json", met)  # written last: its presence marks a complete run
+    print(f"{name}: violations={met['ppb_violations']} min_margin={met['ppb_min_margin']} "
+          f"param_error_final={met['param_error_final']} settle={met['settle_time']} wall={wall:.1f}s -> {out}")
+    return 0
+
+
+def cmd_compare(args):
+    cfg = _load(args.config)
+    from . import api
+    from .compare import markdown_table
+    from .figures import comparison_figures
+    from .io import atomic_write_json, atomic_write_text
+
+    out = Path(args.out)
+    names = args.controllers.split(",") if args.controllers else cfg["controller"]["compare"]
+    results, runs = {}, {}
+    for name in names:
+        b, traj, wall = api.simulate(cfg, name)
+        met = api.run_metrics(cfg, b, traj)
+        met["wall_time_s"] = wall
+        results[name] = met
+        runs[name] = api.trajectory_arrays(b, traj)
+        print(f"  {name:20s} violations={met['ppb_violations']:6d} rmse={[round(x, 5) for x in met['rmse']]} "
+              f"param_err={met['param_error_final']}")
+    comparison_figures(runs, out / "figures")
+    atomic_write_text(out / "comparison.md", markdown_table(results))
+    atomic_write_json(out / "comparison.json", {"config": cfg["_path"], "controllers": results})
+    print(f"-> {out}/comparison.json")
+    return 0
+
+
+def cmd_tune(args):
+    from tuning.cli import main as tune_main
+
+    return tune_main(args)
+
+
+def cmd_bench(args):
+    from benchmarks.bench import main as bench_main
+
+    return bench_main(args)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="ncptc", description="Predefined-time composite adaptive control (NCLPTC) in JAX")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("run", help="run one controller on a case")
+    p.add_argument("config")
+    p.add_argument("--out", default="out/run")
+    p.add_argument("--controller", default=None)
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(fn=cmd_run)
+    p = sub.add_parser("compare", help="run every controller on a case")
+    p.add_argument("config")
+    p.add_argument("--out", default="out/compare")
+    p.add_argument("--controllers", default=None, help="comma-separated subset")
+    p.set_defaults(fn=cmd_compare)
+    p = sub.add_parser("validate", help="check a config without running it")
+    p.add_argument("config")
+    p.set_defaults(fn=cmd_validate)
+    p = sub.add_parser("tune", help="tune gains by gradients through batched rollouts")
+    p.add_argument("config")
+    p.add_argument("--out", default="out/tune")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--iters", type=int, default=None)
+    p.set_defaults(fn=cmd_tune)
+    p = sub.add_parser("bench", help="throughput benchmarks")
+    p.add_argument("--out", default="out/bench")
+    p.add_argument("--quick", action="store_true")
+    p.set_defaults(fn=cmd_bench)
+    args = ap.parse_args(argv)
+    from .config import ConfigError
+
+    try:
+        return args.fn(args)
+    except ConfigError as exc:
+        print(f"config error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

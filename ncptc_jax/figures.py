@@ -1,0 +1,104 @@
+"""Figures as PNG (matplotlib, Agg backend): the paper's Figs. 3-9 for one run or a comparison."""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .io import atomic_savefig  # noqa: E402
+
+
+def _save(fig, path):
+    fig.tight_layout()
+    atomic_savefig(fig, path, dpi=110)
+    plt.close(fig)
+
+
+def run_figures(arrs: dict, outdir, param_names, title=""):
+    """Errors in their bounds, parameter estimates, ||theta_hat||, torques. arrs: the npz dict."""
+    outdir.mkdir(parents=True, exist_ok=True)
+    t, e = arrs["t"], arrs["q"] - arrs["q_d"]
+    n = e.shape[1]
+    fig, ax = plt.subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
+    for j in range(n):
+        a = ax[j, 0]
+        a.plot(t, e[:, j], label=f"e{j + 1}")
+        a.plot(t, arrs["lower"][:, j], "k--", lw=0.8, label="bounds")
+        a.plot(t, arrs["upper"][:, j], "k--", lw=0.8)
+        a.set_ylabel(f"e{j + 1} [rad]")
+        a.legend(loc="upper right", fontsize=8)
+    ax[-1, 0].set_xlabel("t [s]")
+    ax[0, 0].set_title(f"{title} tracking errors and performance bounds")
+    _save(fig, outdir / "errors.png")
+
+    th, theta = arrs["theta_hat"], arrs["theta"]
+    if th.shape[1] == len(theta) and th.shape[1] > 0:
+        m = len(theta)
+        cols = min(4, m)
+        rows = int(np.ceil(m / cols))
+        fig, ax = plt.subplots(rows, cols, figsize=(3 * cols, 2.2 * rows), squeeze=False)
+        for i in range(rows * cols):
+            a = ax[i // cols, i % cols]
+            if i >= m:
+                a.axis("off")
+                continue
+            a.plot(t, th[:, i], label="estimate")
+            a.axhline(theta[i], color="k", ls="--", lw=0.8, label="true")
+            a.set_title(param_names[i] if i < len(param_names) else f"theta{i + 1}", fontsize=8)
+        ax[0, 0].legend(fontsize=7)
+        _save(fig, outdir / "parameters.png")
+        fig, a = plt.subplots(figsize=(7, 2.8))
+        a.plot(t, np.linalg.norm(th, axis=1), label="||theta_hat||")
+        a.axhline(np.linalg.norm(theta), color="k", ls="--", lw=0.8, label="||theta||")
+        a.set_xlabel("t [s]")
+        a.legend()
+        _save(fig, outdir / "theta_norm.png")
+
+    fig, ax = plt.subplots(n, 1, figsize=(7, 2.2 * n), sharex=True, squeeze=False)
+    for j in range(n):
+        ax[j, 0].plot(t, arrs["tau"][:, j])
+        ax[j, 0].set_ylabel(f"tau{j + 1} [N m]")
+    ax[-1, 0].set_xlabel("t [s]")
+    _save(fig, outdir / "torques.png")
+
+
+def comparison_figures(runs: dict, outdir):
+    """runs: {name: arrs}. Errors of all controllers with the bounds (Figs. 3/4),
+    ||theta_hat|| of the learning controllers (Fig. 6), inputs per controller and joint (Figs. 7/9)."""
+    outdir.mkdir(parents=True, exist_ok=True)
+    any_arr = next(iter(runs.values()))
+    t = any_arr["t"]
+    n = any_arr["q"].shape[1]
+    fig, ax = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True, squeeze=False)
+    for j in range(n):
+        a = ax[j, 0]
+        for name, r in runs.items():
+            a.plot(t, (r["q"] - r["q_d"])[:, j], lw=1, label=name)
+        a.plot(t, any_arr["lower"][:, j], "k--", lw=0.8, label="bounds")
+        a.plot(t, any_arr["upper"][:, j], "k--", lw=0.8)
+        hi = 1.5 * max(np.max(np.abs(any_arr["lower"][:, j])), np.max(np.abs(any_arr["upper"][:, j])))
+        a.set_ylim(-hi, hi)
+        a.set_ylabel(f"e{j + 1} [rad]")
+    ax[0, 0].legend(fontsize=7, ncol=3)
+    ax[-1, 0].set_xlabel("t [s]")
+    _save(fig, outdir / "errors_all.png")
+
+    fig, a = plt.subplots(figsize=(8, 3))
+    for name, r in runs.items():
+        if r["learns"]:
+            a.plot(t, np.linalg.norm(r["theta_hat"], axis=1), label=name)
+    a.axhline(np.linalg.norm(any_arr["theta"]), color="k", ls="--", lw=0.8, label="||theta||")
+    a.set_xlabel("t [s]")
+    a.set_ylabel("||theta_hat||")
+    a.legend(fontsize=8)
+    _save(fig, outdir / "theta_norm_all.png")
+
+    k = len(runs)
+    fig, ax = plt.subplots(k, n, figsize=(4 * n, 1.9 * k), sharex=True, squeeze=False)
+    for i, (name, r) in enumerate(runs.items()):
+        for j in range(n):
+            ax[i, j].plot(t, r["tau"][:, j], lw=0.8)
+            ax[i, j].set_title(f"{name}: tau{j + 1}", fontsize=8)
+    _save(fig, outdir / "torques_all.png")

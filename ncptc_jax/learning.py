@@ -1,0 +1,235 @@
+"""Filtered regression without acceleration, excitation matrix, interval-excitation
+freezing (paper eqs. 20-26, spec §6) and the composite learning law with projection
+(eq. 27, corrected as in spec §7).
+
+Discrete-time formulation (dt fixed):
+  * filters x_f' = a (x - x_f) are advanced with the zero-order-hold exact factor
+    c = 1 - exp(-a dt) (exact for the piecewise-constant torque);
+  * the window integrals Theta = int W_f^T W_f, N = int W_f^T tau_f over [t - t_d, t]
+    are kept as a ring of K block sums of B = t_d / (K dt) steps: memory K (m^2 + m)
+    instead of t_d/dt (m^2 + m). Exact while t < t_d (the window is then [0, t]); after
+    that the window covers between (K-1) B and K B steps (length in [t_d - t_d/K, t_d]);
+  * lambda_min is taken of the parameter-normalised matrix D Theta D, D = diag(theta_scale)
+    (spec §11: the raw lambda_min is a units effect), and compared with sigma there.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .control import predefined_time_gain
+
+
+class LearningGains(NamedTuple):
+    """Traced gains of the learning part.
+
+    Gamma: (m,) adaptation gains (diagonal Gamma);  a: scalar filter constant [1/s];
+    T_e: scalar freeze time [s] (freeze='fixed');  sigma: scalar IE level (normalised);
+    theta_scale: (m,) nominal magnitudes used for normalisation;  lower, upper: (m,)
+    projection box;  Tc, eta: predefined-time constants of the epsilon term;
+    v_floor: floor of V_eps inside its powers;  eps_gain: multiplier c_eps of the eps term
+    (1 = the paper's law; a named departure when larger, see composite_update).
+    """
+
+    Gamma: jax.Array
+    a: jax.Array
+    T_e: jax.Array
+    sigma: jax.Array
+    theta_scale: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    Tc: jax.Array
+    eta: jax.Array
+    v_floor: jax.Array
+    eps_gain: jax.Array
+
+
+class FilterState(NamedTuple):
+    """Filter states at the current sample and the previous inputs.
+
+    Y1f, Y2f: (n, m); tauf: (n,); Y1p, Y2p: (n, m) regressor parts at the previous sample;
+    taup: (n,) torque applied since the previous sample; started: bool (False at t0).
+    """
+
+    Y1f: jax.Array
+    Y2f: jax.Array
+    tauf: jax.Array
+    Y1p: jax.Array
+    Y2p: jax.Array
+    taup: jax.Array
+    started: jax.Array
+
+
+class ExcitationState(NamedTuple):
+    """Ring of block sums and the frozen pair.
+
+    blocks_T: (K, m, m); blocks_N: (K, m); idx, count: int32 scalars;
+    Theta_bar: (m, m); N_bar: (m,); lam_bar: scalar lambda_min(D Theta_bar D);
+    lam_win: scalar lambda_min of the current window; ie_time: first t with lam_bar >= sigma
+    (inf if never).
+    """
+
+    blocks_T: jax.Array
+    blocks_N: jax.Array
+    idx: jax.Array
+    count: jax.Array
+    Theta_bar: jax.Array
+    N_bar: jax.Array
+    lam_bar: jax.Array
+    lam_win: jax.Array
+    ie_time: jax.Array
+
+
+def split_regressor(arm, q, qd):
+    """(Y1, Y2), each (n, m), with Y1 theta = H(q) qd and Y2 theta = -C^T qd + F qd + g,
+    so that Y(q, qd, qd, qdd) theta = d/dt[Y1 theta] + Y2 theta (spec §6).
+
+    Derived from any regressor: Y1 = Y(q,0,0,qd) - Y(q,0,0,0); H_dot qd is the jvp of
+    Y1(., qd) along qd; Y2 = Y(q,qd,qd,0) - H_dot qd.
+    """
+    z = jnp.zeros_like(qd)
+
+    def y1(qq):
+        return arm.regressor(qq, z, z, qd) - arm.regressor(qq, z, z, z)
+
+    Y1, Hdot_qd = jax.jvp(y1, (q,), (qd,))
+    Y2 = arm.regressor(q, qd, qd, z) - Hdot_qd
+    return Y1, Y2
+
+
+def filter_init(arm, q0, qd0):
+    """Y1f(0) = Y1(0), Y2f(0) = 0, tau_f(0) = 0 (spec §6)."""
+    Y1, Y2 = split_regressor(arm, q0, qd0)
+    z = jnp.zeros((arm.n,), dtype=Y1.dtype)
+    return FilterState(Y1, jnp.zeros_like(Y1), z, Y1, Y2, z, jnp.asarray(False))
+
+
+def filtered_regressor(a, f: FilterState, Y1):
+    """W_f = a (Y1 - Y1f) + Y2f, (n, m); tau_f = W_f theta up to integration error."""
+    return a * (Y1 - f.Y1f) + f.Y2f
+
+
+def filter_advance(a, dt, f: FilterState, Y1, Y2) -> FilterState:
+    """Advance x_f' = a (x - x_f) from the previous sample to this one, exactly for a
+    torque held over the step (zero-order hold) and for regressor parts varying linearly
+    between the samples (first-order hold):
+    x_f+ = e^{-a dt} x_f + (1 - e^{-a dt}) x0 + (x1 - x0) (1 - (1 - e^{-a dt}) / (a dt)).
+    No-op at t0."""
+    h = a * dt
+    c0 = -jnp.expm1(-h)  # 1 - e^{-h}
+    c1 = 1.0 - c0 / h
+    c0 = jnp.where(f.started, c0, 0.0)
+    c1 = jnp.where(f.started, c1, 0.0)
+    foh = lambda xf, x0, x1: xf + c0 * (x0 - xf) + c1 * (x1 - x0)
+    return FilterState(foh(f.Y1f, f.Y1p, Y1), foh(f.Y2f, f.Y2p, Y2), f.tauf + c0 * (f.taup - f.tauf),
+                       Y1, Y2, f.taup, f.started)
+
+
+def filter_commit(f: FilterState, tau) -> FilterState:
+    """Record the torque applied from this sample on."""
+    return f._replace(taup=tau, started=jnp.asarray(True))
+
+
+def excitation_init(m, K, dtype):
+    z = jnp.zeros((m, m), dtype)
+    return ExcitationState(
+        jnp.zeros((K, m, m), dtype), jnp.zeros((K, m), dtype), jnp.int32(0), jnp.int32(0),
+        z, jnp.zeros((m,), dtype), jnp.asarray(0.0, dtype), jnp.asarray(0.0, dtype),
+        jnp.asarray(jnp.inf, dtype))
+
+
+def lambda_min_normalised(Theta, theta_scale):
+    """lambda_min(D Theta D), D = diag(theta_scale); no gradient flows through it."""
+    Tn = theta_scale[:, None] * Theta * theta_scale[None, :]
+    Tn = 0.5 * (Tn + Tn.T)
+    return jax.lax.stop_gradient(jnp.linalg.eigvalsh(jax.lax.stop_gradient(Tn))[0])
+
+
+def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, block_steps: int,
+                    freeze: str, monitor: bool = True) -> ExcitationState:
+    """Accumulate the window, then freeze per eq. (25) ('fixed': Theta_bar = Theta(t) for
+    t < T_e) or by data ('best': keep the window with the largest lambda_min so far)."""
+    K = ex.blocks_T.shape[0]
+    dT = dt * (Wf.T @ Wf)
+    dN = dt * (Wf.T @ tauf)
+    bT = ex.blocks_T.at[ex.idx].add(dT)
+    bN = ex.blocks_N.at[ex.idx].add(dN)
+    count = ex.count + 1
+    wrap = count >= block_steps
+    idx = jnp.where(wrap, (ex.idx + 1) % K, ex.idx)
+    bT = jnp.where(wrap, bT.at[idx].set(0.0), bT)
+    bN = jnp.where(wrap, bN.at[idx].set(0.0), bN)
+    count = jnp.where(wrap, 0, count)
+    Theta = jnp.sum(bT, axis=0)
+    N = jnp.sum(bN, axis=0)
+    if monitor or freeze == "best":
+        lam_win = lambda_min_normalised(Theta, g.theta_scale)
+    else:
+        lam_win = ex.lam_win
+    if freeze == "fixed":
+        take = t < g.T_e
+    elif freeze == "best":
+        take = lam_win > ex.lam_bar
+    else:
+        raise ValueError(f"freeze must be 'fixed' or 'best', got {freeze!r}")
+    Theta_bar = jnp.where(take, Theta, ex.Theta_bar)
+    N_bar = jnp.where(take, N, ex.N_bar)
+    lam_bar = jnp.where(take, lam_win, ex.lam_bar)
+    ie_time = jnp.where((lam_bar >= g.sigma) & jnp.isinf(ex.ie_time), t, ex.ie_time)
+    return ExcitationState(bT, bN, idx, count, Theta_bar, N_bar, lam_bar, lam_win, ie_time)
+
+
+def epsilon_gain(g: LearningGains, eps):
+    """kappa_eps = pi/(2 eta Tc) ((1/2 eps^T Gamma^-1 eps)^{-eta/2} + (.)^{eta/2})."""
+    V = 0.5 * jnp.sum(eps**2 / g.Gamma)
+    return predefined_time_gain(V, g.Tc, g.eta, g.v_floor)
+
+
+def project(g: LearningGains, theta_hat):
+    """Proj onto the box [lower, upper] (applied after the discrete update, spec §7)."""
+    return jnp.clip(theta_hat, g.lower, g.upper)
+
+
+def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt, step: str = "implicit"):
+    """One step of the composite learning law (27), corrected sign (spec §7):
+
+    theta_hat' = Gamma [ c_eps kappa_eps Theta_bar^T Gamma eps - Y^T sigma ],  eps = N_bar - Theta_bar theta_hat,
+
+    with c_eps = g.eps_gain (1 in the paper).
+
+    step='explicit': forward Euler of the law as printed.
+    step='implicit': backward Euler in the eps term (departure, spec §11):
+        (I + dt k A) theta+ = theta + dt Gamma (k Theta_bar^T Gamma N_bar - Y^T sigma),  k = c_eps kappa_eps,
+        A = Gamma Theta_bar^T Gamma Theta_bar.
+      Since Theta_bar is symmetric and Gamma diagonal, A = G^1/2 S^2 G^-1/2 with the symmetric
+      S = G^1/2 Theta_bar G^1/2, so the solve is done through eigh(S):
+      theta+ = G^1/2 U diag(1 / (1 + dt k s_i^2)) U^T G^-1/2 b, evaluated per eigen-direction
+      as w (z - dt t) + dt k s w n (z, n, t: theta, the data and the tracking term in those
+      coordinates) so that no large terms cancel: stable for any gain, also in float32. It is the proximal (regularised least-squares) step of the
+      eps term: a large gain turns it into a least-squares reset to Theta_bar^-1 N_bar along
+      the excited directions while the tracking term keeps acting along the others.
+    Returns (theta_hat+ (m,), eps (m,)).
+    """
+    eps = N_bar - Theta_bar @ theta_hat
+    kap = g.eps_gain * epsilon_gain(g, eps)
+    G = g.Gamma
+    track = Y.T @ sigma
+    if step == "explicit":
+        new = theta_hat + dt * G * (kap * (Theta_bar.T @ (G * eps)) - track)
+    elif step == "implicit":
+        rg = jnp.sqrt(G)
+        S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
+        s, U = jnp.linalg.eigh(S)
+        c = dt * kap
+        w = 1.0 / (1.0 + c * s**2)
+        z = U.T @ (theta_hat / rg)  # theta in the eigen-coordinates of S
+        nz = U.T @ (rg * N_bar)  # the data term: S z* = nz at the least-squares solution
+        tz = U.T @ (rg * track)
+        # w (z - dt tz) + (1 - w) nz / s, written without cancellation: (1 - w)/s = c s w
+        z_new = w * (z - dt * tz) + c * s * w * nz
+        new = rg * (U @ z_new)
+    else:
+        raise ValueError(f"learning step must be 'implicit' or 'explicit', got {step!r}")
+    return project(g, new), eps

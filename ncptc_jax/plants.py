@@ -1,0 +1,84 @@
+"""Plants: the closed-form rigid-body plant (any arm with mass_matrix/bias) and the MuJoCo
+MJX plant. Both expose
+
+    state = plant.init(params, q0, qd0)
+    state = plant.step(params, state, tau, dt)      # tau held constant over dt (ZOH)
+    q, qd = plant.observe(state)
+
+`params` is a pytree of traced numbers (theta for the closed form, an mjx.Model for MJX),
+so payloads can be vmapped.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class RigidState(NamedTuple):
+    q: jax.Array
+    qd: jax.Array
+
+
+def forward_dynamics(arm, theta, q, qd, tau):
+    """qdd = H(q)^-1 (tau - C qd - F qd - g), (n,)."""
+    H = arm.mass_matrix(theta, q)
+    return jnp.linalg.solve(H, tau - arm.bias(theta, q, qd))
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedFormPlant:
+    """H(q) qdd + C qd + F qd + g = tau, integrated with classical RK4 (default) or
+    semi-implicit Euler. RK4 is the default so that the plant's integration error
+    (O(dt^4)) is far below the controller's sampled-data effects at dt = 1 ms."""
+
+    arm: Any
+    integrator: str = "rk4"
+    name: str = "closed_form"
+
+    def init(self, theta, q0, qd0):
+        return RigidState(q0, qd0)
+
+    def observe(self, st):
+        return st.q, st.qd
+
+    def step(self, theta, st, tau, dt):
+        f = lambda q, qd: (qd, forward_dynamics(self.arm, theta, q, qd, tau))
+        if self.integrator == "euler":
+            qdd = f(st.q, st.qd)[1]
+            qd = st.qd + dt * qdd
+            return RigidState(st.q + dt * qd, qd)
+        if self.integrator != "rk4":
+            raise ValueError(f"integrator must be 'rk4' or 'euler', got {self.integrator!r}")
+        k1q, k1v = f(st.q, st.qd)
+        k2q, k2v = f(st.q + 0.5 * dt * k1q, st.qd + 0.5 * dt * k1v)
+        k3q, k3v = f(st.q + 0.5 * dt * k2q, st.qd + 0.5 * dt * k2v)
+        k4q, k4v = f(st.q + dt * k3q, st.qd + dt * k3v)
+        q = st.q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
+        qd = st.qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        return RigidState(q, qd)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MJXPlant:
+    """MuJoCo MJX plant: mjx.step with qfrc_applied = tau. `params` is the mjx.Model
+    (so that payload variations can be vmapped); dt must equal the model's timestep
+    (checked when the plant is built by the config layer)."""
+
+    template: Any  # an mjx.Data template (arrays), for init
+    name: str = "mjx"
+
+    def init(self, model, q0, qd0):
+        d = self.template.replace(qpos=q0.astype(self.template.qpos.dtype),
+                                  qvel=qd0.astype(self.template.qvel.dtype))
+        return d
+
+    def observe(self, d):
+        return d.qpos, d.qvel
+
+    def step(self, model, d, tau, dt):
+        from mujoco import mjx
+        d = d.replace(qfrc_applied=tau.astype(d.qfrc_applied.dtype))
+        return mjx.step(model, d)

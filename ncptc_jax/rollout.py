@@ -1,0 +1,222 @@
+"""Closed-loop rollouts as pure functions under jax.lax.scan.
+
+    traj = rollout(scenario, params)         # jit-compiled on first call per structure
+
+`Scenario` is static (plant, controller, dt, steps, recording); `RolloutParams` holds every
+number (gains, plant parameters, reference, initial state, metric PPF, faults), so vmap over
+any of them (initial conditions, payloads, gains) works unchanged and a new gain value does
+not recompile.
+
+Each control period: the controller reads (t, q, qd) (with measurement noise), outputs tau,
+which passes the optional delay line and plant-side saturation and is held over dt while
+the plant integrates (with disturbance d(t) added). Metrics are accumulated in the carry
+(streaming), so they are exact even when the trajectory is subsampled.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import ppf as _ppf
+from . import references as R
+
+
+class Faults(NamedTuple):
+    """Fault parameters (traced), zeros = no fault. Shapes (n,) unless stated.
+
+    d_amp, d_freq, d_phase, d_bias: disturbance d(t) = d_bias + d_amp sin(d_freq t + d_phase) [N m];
+    noise_q, noise_qd: std of Gaussian measurement noise [rad], [rad/s];
+    plant_tau_max: plant-side torque saturation [N m] (inf = none);
+    payload_time: scalar time at which the plant parameters switch to `params_after`.
+    """
+
+    d_amp: jax.Array
+    d_freq: jax.Array
+    d_phase: jax.Array
+    d_bias: jax.Array
+    noise_q: jax.Array
+    noise_qd: jax.Array
+    plant_tau_max: jax.Array
+    payload_time: jax.Array
+
+
+def no_faults(n, dtype=jnp.float32):
+    z = jnp.zeros((n,), dtype)
+    return Faults(z, z, z, z, z, z, jnp.full((n,), jnp.inf, dtype), jnp.asarray(jnp.inf, dtype))
+
+
+class RolloutParams(NamedTuple):
+    gains: Any
+    plant_params: Any
+    plant_params_after: Any  # parameters after the payload change (same structure)
+    ref: Any
+    q0: jax.Array
+    qd0: jax.Array
+    ppf: _ppf.PPFParams  # the performance bounds the metrics are taken against
+    faults: Faults
+    key: jax.Array
+
+
+class Record(NamedTuple):
+    """Recorded samples, each with a leading (T,) axis."""
+
+    t: jax.Array
+    q: jax.Array
+    qd: jax.Array
+    q_d: jax.Array
+    qd_d: jax.Array
+    tau: jax.Array
+    theta_hat: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    lambda_min: jax.Array
+
+
+class Metrics(NamedTuple):
+    """Streaming metrics over every control step (not only the recorded ones)."""
+
+    violations: jax.Array  # int32: steps with any joint outside its bounds (NaN counts)
+    first_violation: jax.Array  # time of the first violation (inf if none)
+    min_margin: jax.Array  # smallest (distance to a bound)/chi over joints and time
+    ise: jax.Array  # (n,) integral of e^2
+    iae: jax.Array  # (n,) integral of |e|
+    effort: jax.Array  # (n,) integral of tau^2
+    tau_peak: jax.Array  # (n,) max |tau|
+    tau_tv: jax.Array  # (n,) total variation of tau
+    ie_time: jax.Array  # first IE time (inf if never)
+    nonfinite: jax.Array  # int32 steps with a non-finite value
+
+
+class Trajectory(NamedTuple):
+    record: Record
+    metrics: Metrics
+    theta_hat_final: jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scenario:
+    """Static structure of a rollout.
+
+    steps: total control steps; record_every: keep one sample every this many steps
+    (steps must be a multiple); delay: control-loop delay in whole steps (static).
+    """
+
+    plant: Any
+    controller: Any
+    dt: float
+    steps: int
+    record_every: int = 1
+    delay: int = 0
+
+
+class _Carry(NamedTuple):
+    t: jax.Array
+    k: jax.Array
+    plant: Any
+    ctrl: Any
+    d_lo: jax.Array
+    d_hi: jax.Array
+    tau_prev: jax.Array
+    delay_buf: jax.Array
+    key: jax.Array
+    met: Metrics
+
+
+def _disturbance(f: Faults, t):
+    return f.d_bias + f.d_amp * jnp.sin(f.d_freq * t + f.d_phase)
+
+
+def _step(scn: Scenario, p: RolloutParams, c: _Carry):
+    plant, ctrl, dt = scn.plant, scn.controller, scn.dt
+    q, qd = plant.observe(c.plant)
+    key, kq, kv = jax.random.split(c.key, 3)
+    qm = q + p.faults.noise_q * jax.random.normal(kq, q.shape, q.dtype)
+    qdm = qd + p.faults.noise_qd * jax.random.normal(kv, qd.shape, qd.dtype)
+    tau_c, ctrl_state, info = ctrl.step(p.gains, c.ctrl, c.t, qm, qdm, p.ref)
+    if scn.delay > 0:
+        tau_app = c.delay_buf[0]
+        delay_buf = jnp.concatenate([c.delay_buf[1:], tau_c[None]], axis=0)
+    else:
+        tau_app, delay_buf = tau_c, c.delay_buf
+    tau_app = jnp.clip(tau_app, -p.faults.plant_tau_max, p.faults.plant_tau_max)
+    after = c.t >= p.faults.payload_time
+    pp = jax.tree_util.tree_map(lambda a, b: jnp.where(after, b, a), p.plant_params, p.plant_params_after)
+    new_plant = plant.step(pp, c.plant, tau_app + _disturbance(p.faults, c.t), dt)
+
+    # metrics against the true (noise-free) state
+    q_d, qd_d, _ = R.derivatives(p.ref, c.t)
+    e = q - q_d
+    tr = _ppf.transform(p.ppf, c.d_lo, c.d_hi, c.t, e)
+    bad = ~jnp.all(tr.inside)
+    finite = jnp.all(jnp.isfinite(tau_app)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+    m = c.met
+    e_safe = jnp.where(jnp.isfinite(e), e, 0.0)
+    tau_safe = jnp.where(jnp.isfinite(tau_app), tau_app, 0.0)
+    met = Metrics(
+        violations=m.violations + (bad | ~finite).astype(jnp.int32),
+        first_violation=jnp.where((bad | ~finite) & jnp.isinf(m.first_violation), c.t, m.first_violation),
+        min_margin=jnp.minimum(m.min_margin, jnp.min(tr.margin)),
+        ise=m.ise + dt * e_safe**2,
+        iae=m.iae + dt * jnp.abs(e_safe),
+        effort=m.effort + dt * tau_safe**2,
+        tau_peak=jnp.maximum(m.tau_peak, jnp.abs(tau_safe)),
+        tau_tv=m.tau_tv + jnp.where(c.k > 0, jnp.abs(tau_safe - c.tau_prev), 0.0),
+        ie_time=info.ie_time,
+        nonfinite=m.nonfinite + (~finite).astype(jnp.int32),
+    )
+    rec = Record(c.t, q, qd, q_d, qd_d, tau_app, info.theta_hat, c.d_lo * tr.chi, c.d_hi * tr.chi,
+                 info.lambda_min)
+    new = _Carry(c.t + dt, c.k + 1, new_plant, ctrl_state, c.d_lo, c.d_hi, tau_safe, delay_buf, key, met)
+    return new, rec
+
+
+def init_carry(scn: Scenario, p: RolloutParams) -> _Carry:
+    dtype = p.q0.dtype
+    n = p.q0.shape[0]
+    t0 = jnp.asarray(0.0, dtype)
+    q_d0, _, _ = R.derivatives(p.ref, t0)
+    d_lo, d_hi = _ppf.bounds_from_initial_error(p.ppf, p.q0 - q_d0)
+    z = jnp.zeros((n,), dtype)
+    met = Metrics(jnp.int32(0), jnp.asarray(jnp.inf, dtype), jnp.asarray(jnp.inf, dtype), z, z, z, z, z,
+                  jnp.asarray(jnp.inf, dtype), jnp.int32(0))
+    return _Carry(
+        t0, jnp.int32(0), scn.plant.init(p.plant_params, p.q0, p.qd0),
+        scn.controller.init(p.gains, t0, p.q0, p.qd0, p.ref), d_lo, d_hi, z,
+        jnp.zeros((max(scn.delay, 1), n), dtype), p.key, met)
+
+
+def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1) -> Trajectory:
+    """Run the closed loop for scn.steps steps. Pure; jit it with `scn` static
+    (see :func:`make_rollout`). Recorded arrays have T = steps // record_every samples,
+    the sample of each chunk's first step."""
+    if scn.steps % scn.record_every:
+        raise ValueError("steps must be a multiple of record_every")
+    chunks = scn.steps // scn.record_every
+
+    def inner(c, _):
+        return _step(scn, p, c)
+
+    def outer(c, _):
+        c, recs = jax.lax.scan(inner, c, None, length=scn.record_every, unroll=unroll)
+        return c, jax.tree_util.tree_map(lambda x: x[0], recs)
+
+    c0 = init_carry(scn, p)
+    if scn.record_every == 1:
+        cT, rec = jax.lax.scan(inner, c0, None, length=scn.steps, unroll=unroll)
+    else:
+        cT, rec = jax.lax.scan(outer, c0, None, length=chunks)
+    return Trajectory(rec, cT.met, getattr(cT.ctrl, "theta_hat", jnp.zeros((0,), p.q0.dtype)))
+
+
+@functools.lru_cache(maxsize=64)
+def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1):
+    """A jitted rollout for this scenario; batched=True vmaps over a leading axis of
+    every leaf of RolloutParams."""
+    f = functools.partial(rollout, scn, unroll=unroll)
+    if batched:
+        f = jax.vmap(f)
+    return jax.jit(f)

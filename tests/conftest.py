@@ -1,0 +1,22 @@
+import os
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4")
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import pathlib  # noqa: E402
+
+import pytest  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def case1_path():
+    return ROOT / "configs" / "case1_regulation.toml"
+
+
+@pytest.fixture
+def case2_path():
+    return ROOT / "configs" / "case2_tracking.toml"

@@ -1,0 +1,116 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ncptc_jax import learning as L
+from ncptc_jax import two_link as TL
+from ncptc_jax.api import simulate
+
+from helpers import short_config
+
+
+def _lg(m=7, Gamma=None, eps_gain=1.0):
+    f = jnp.asarray
+    G = jnp.ones(m) * 0.5 if Gamma is None else Gamma
+    return L.LearningGains(G, f(20.0), f(0.3), f(0.06), jnp.ones(m), -10 * jnp.ones(m), 10 * jnp.ones(m),
+                           f(0.8), f(0.5), f(1e-12), f(eps_gain))
+
+
+def test_implicit_step_equals_direct_solve():
+    rng = np.random.default_rng(0)
+    m = 7
+    A = rng.normal(size=(m, m))
+    Theta = jnp.asarray(A @ A.T + 0.1 * np.eye(m))
+    N = jnp.asarray(rng.normal(size=m))
+    Y = jnp.asarray(rng.normal(size=(2, m)))
+    sigma = jnp.asarray(rng.normal(size=2))
+    th = jnp.asarray(rng.normal(size=m)) * 0.1
+    G = jnp.asarray(rng.uniform(0.1, 2.0, m))
+    g = _lg(m, G, eps_gain=3.0)
+    dt = 1e-3
+    new, eps = L.composite_update(g, th, Theta, N, Y, sigma, dt, "implicit")
+    kap = g.eps_gain * L.epsilon_gain(g, N - Theta @ th)
+    Amat = G[:, None] * (Theta.T * G[None, :]) @ Theta
+    b = th + dt * G * (kap * Theta.T @ (G * N) - Y.T @ sigma)
+    direct = np.linalg.solve(np.eye(m) + dt * kap * np.asarray(Amat), np.asarray(b))
+    np.testing.assert_allclose(new, np.clip(direct, -10, 10), rtol=1e-9, atol=1e-12)
+
+
+def test_explicit_step_is_the_printed_law():
+    rng = np.random.default_rng(1)
+    m = 7
+    A = rng.normal(size=(m, m))
+    Theta, N = jnp.asarray(A @ A.T), jnp.asarray(rng.normal(size=m))
+    Y, sigma, th = jnp.asarray(rng.normal(size=(2, m))), jnp.asarray(rng.normal(size=2)), jnp.zeros(m)
+    g = _lg(m)
+    new, eps = L.composite_update(g, th, Theta, N, Y, sigma, 1e-3, "explicit")
+    kap = L.epsilon_gain(g, eps)
+    expect = th + 1e-3 * g.Gamma * (kap * Theta.T @ (g.Gamma * eps) - Y.T @ sigma)
+    np.testing.assert_allclose(new, expect, rtol=1e-12)
+
+
+def test_large_gain_is_a_least_squares_reset():
+    rng = np.random.default_rng(2)
+    m = 7
+    A = rng.normal(size=(m, m))
+    Theta = jnp.asarray(A @ A.T + np.eye(m))
+    theta_true = jnp.asarray(rng.uniform(-1, 1, m))
+    g = _lg(m, eps_gain=1e12)
+    new, _ = L.composite_update(g, jnp.zeros(m), Theta, Theta @ theta_true, jnp.zeros((2, m)), jnp.zeros(2), 1e-3)
+    np.testing.assert_allclose(new, theta_true, rtol=1e-6, atol=1e-8)
+
+
+def test_projection_box():
+    g = _lg()
+    out = L.project(g, jnp.array([-20.0, 20.0, 0.0, 5.0, -5.0, 11.0, -11.0]))
+    np.testing.assert_array_equal(out, [-10, 10, 0, 5, -5, 10, -10])
+
+
+def test_filtered_identity_along_closed_loop():
+    """tau_f = W_f theta along a closed-loop trajectory (spec §6), and Theta theta = N."""
+    cfg = short_config(horizon=0.5, **{"run.dtype": "float64"})
+    from ncptc_jax import build, rollout as RO
+
+    b = build.build(cfg)
+    scn, p = b.scenario, b.params
+
+    @jax.jit
+    def go(p):
+        c = RO.init_carry(scn, p)
+        c, _ = jax.lax.scan(lambda c, _: RO._step(scn, p, c), c, None, length=scn.steps)
+        return c
+
+    c = go(p)
+    arm = TL.TwoLinkArm()
+    q, qd = c.plant.q, c.plant.qd
+    Y1, _ = L.split_regressor(arm, q, qd)
+    Wf = L.filtered_regressor(p.gains.learn.a, c.ctrl.filt, c.ctrl.filt.Y1p)
+    theta = jnp.asarray(b.theta)
+    np.testing.assert_allclose(Wf @ theta, c.ctrl.filt.tauf, rtol=2e-3, atol=2e-3)
+    Theta = c.ctrl.exc.Theta_bar
+    N = c.ctrl.exc.N_bar
+    assert float(jnp.linalg.norm(N - Theta @ theta) / jnp.linalg.norm(N)) < 1e-3
+
+
+def test_excitation_ring_matches_full_window():
+    """Block sums: exact while t < t_d, then a window of between (K-1)B and KB steps."""
+    m, K, B = 3, 4, 5
+    g = _lg(m)
+    ex = L.excitation_init(m, K, jnp.float64)
+    rng = np.random.default_rng(3)
+    Ws = [jnp.asarray(rng.normal(size=(2, m))) for _ in range(40)]
+    for k, W in enumerate(Ws):
+        ex = L.excitation_step(g, ex, W, jnp.zeros(2), 0.0, 1.0, B, "fixed")
+        Theta = np.asarray(jnp.sum(ex.blocks_T, 0))
+        steps_in = (k + 1) if k + 1 <= K * B - 1 else (K - 1) * B + ((k + 1) % B)
+        expect = sum(np.asarray(w.T @ w) for w in Ws[k + 1 - steps_in:k + 1])
+        np.testing.assert_allclose(Theta, expect, rtol=1e-12, atol=1e-12)
+
+
+def test_paper_case_converges():
+    cfg = short_config(horizon=1.0)
+    b, traj, _ = simulate(cfg)
+    th = traj.record.theta_hat
+    err = np.linalg.norm(th - b.theta, axis=1) / np.linalg.norm(b.theta)
+    assert err[-1] < 0.05
+    assert int(traj.metrics.violations) == 0

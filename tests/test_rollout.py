@@ -1,0 +1,84 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ncptc_jax import build, rollout as RO
+from ncptc_jax.api import simulate
+
+from helpers import short_config
+
+
+def test_vmap_over_initial_conditions_matches_single_runs():
+    cfg = short_config(horizon=0.2)
+    b = build.build(cfg)
+    e0s = jnp.array([[0.1, -0.02], [0.1, 0.02], [-0.05, -0.04]], b.params.q0.dtype)
+    q_d0 = b.params.q0 - jnp.asarray(cfg["initial"]["e0"], b.params.q0.dtype)
+    batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (3,) + jnp.shape(x)), b.params)
+    batch = batch._replace(q0=q_d0[None] + e0s)
+    out = RO.make_rollout(b.scenario, batched=True)(batch)
+    single = RO.make_rollout(b.scenario)
+    for i in range(3):
+        one = single(b.params._replace(q0=q_d0 + e0s[i]))
+        np.testing.assert_allclose(out.record.q[i], one.record.q, rtol=1e-5, atol=1e-6)
+        assert int(out.metrics.violations[i]) == int(one.metrics.violations)
+
+
+def test_gains_are_traced_no_recompile():
+    cfg = short_config(horizon=0.05)
+    b = build.build(cfg)
+    f = RO.make_rollout(b.scenario)
+    f(b.params)
+    n0 = f._cache_size()
+    g = b.params.gains
+    g2 = g._replace(smc=g.smc._replace(k=g.smc.k * 1.3), Tc=g.Tc * 0.9, learn=g.learn._replace(Gamma=g.learn.Gamma * 2))
+    out = f(b.params._replace(gains=g2))
+    assert f._cache_size() == n0
+    assert np.all(np.isfinite(out.record.q))
+
+
+def test_lyapunov_decreases_with_true_model():
+    """With theta_hat = theta and learning off, V1 = 1/2 sigma^T H sigma decreases (spec §5)."""
+    cfg = short_config(horizon=0.99, **{"learning.learn": False, "run.dtype": "float64"})
+    b = build.build(cfg)
+    p = b.params._replace(gains=b.params.gains._replace(theta_hat0=jnp.asarray(b.theta)))
+    scn = b.scenario
+    from ncptc_jax import sliding as S
+    from ncptc_jax import two_link as TL
+
+    tr = RO.make_rollout(scn)(p)
+    g = p.gains
+    st = scn.controller.init(g, 0.0, p.q0, p.qd0, p.ref)
+
+    def V(t, q, qd):
+        sl = S.sliding(g.ppf, g.smc, st.d_lo, st.d_hi, p.ref, t, q, qd)
+        return 0.5 * sl.sigma @ TL.mass_matrix(jnp.asarray(b.theta), q) @ sl.sigma
+
+    Vs = np.asarray(jax.vmap(V)(tr.record.t, tr.record.q, tr.record.qd))
+    assert Vs[-1] < 1e-6 * Vs[0]
+    # non-increasing up to sampled-data effects far below V(0) (the reference's
+    # acceleration jumps at its steps, the sat layer's kink)
+    assert np.max(np.diff(Vs)) < 1e-5 * Vs[0]
+    assert np.all(np.diff(Vs[:200]) < 0)
+    e = np.asarray(tr.record.q - tr.record.q_d)
+    assert np.abs(e[-1]).max() < 1e-4  # inside the steady band d chi_inf = 4e-3
+    assert int(tr.metrics.violations) == 0
+
+
+def test_subsampled_recording_keeps_exact_metrics():
+    cfg = short_config(horizon=0.2)
+    b, t1, _ = simulate(cfg)
+    cfg2 = short_config(horizon=0.2, **{"run.record_every": 10})
+    b2, t2, _ = simulate(cfg2)
+    assert t2.record.t.shape[0] == t1.record.t.shape[0] // 10
+    np.testing.assert_allclose(t2.metrics.ise, t1.metrics.ise, rtol=1e-6)
+    assert int(t2.metrics.violations) == int(t1.metrics.violations)
+    np.testing.assert_allclose(t2.record.q, t1.record.q[::10], rtol=1e-6)
+
+
+def test_violation_reported_not_nan():
+    """A large disturbance pushes the error out of the bounds: counted, finite, never NaN."""
+    cfg = short_config(horizon=0.3, **{"faults.d_bias": [40.0, 10.0], "faults.plant_tau_max": [3.0, 3.0]})
+    b, tr, _ = simulate(cfg)
+    assert int(tr.metrics.violations) > 0
+    assert np.isfinite(float(tr.metrics.first_violation))
+    assert np.all(np.isfinite(tr.record.q)) and np.all(np.isfinite(tr.record.tau))
