@@ -1,0 +1,82 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ncptc_jax import baselines as B
+from ncptc_jax import build
+from ncptc_jax import references as R
+from ncptc_jax.api import simulate
+
+from helpers import short_config
+
+NAMES = ["nclptc", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning"]
+
+
+def test_sig_smooth_is_nonsingular_and_continuous():
+    x = jnp.linspace(-0.1, 0.1, 2001)
+    y = B.sig_smooth(x, 0.7, 0.03)
+    outer = np.abs(x) ** 0.7 * np.sign(x)
+    sel = np.abs(x) >= 0.03
+    np.testing.assert_allclose(y[sel], outer[sel], rtol=1e-12)
+    d = jax.vmap(jax.grad(lambda v: B.sig_smooth(v, 0.7, 0.03)))(x)
+    assert np.all(np.isfinite(d)) and float(jnp.max(d)) <= 0.03 ** (0.7 - 1) * (1 + 1e-9)
+    np.testing.assert_allclose(B.sig_smooth(jnp.asarray(0.03 - 1e-12), 0.7, 0.03), 0.03**0.7, rtol=1e-9)
+
+
+def _state(name, cfg):
+    b = build.build(cfg, name)
+    p = b.params
+    ctrl, g = b.scenario.controller, p.gains
+    st = ctrl.init(g, 0.0, p.q0, p.qd0, p.ref)
+    return b, ctrl, g, st, p
+
+
+def test_ftsmc_law_matches_equations():
+    cfg = short_config(**{"run.dtype": "float64"})
+    b, ctrl, g, st, p = _state("ftsmc", cfg)
+    t = jnp.asarray(0.2)
+    q, qd = p.q0 + 0.01, jnp.array([0.3, -0.2])
+    tau, _, _ = ctrl.step(g, st, t, q, qd, p.ref)
+    q_d, qd_d, qdd_d = R.derivatives(p.ref, t)
+    e, ed = q - q_d, qd - qd_d
+    qd_r = qd_d - g.Ka * B.sig(e, g.r) - g.Kb * B.sig_smooth(e, g.p, g.delta)
+    h = 1e-7
+    dqr = lambda tt, qq: R.derivatives(p.ref, tt)[1] - g.Ka * B.sig(qq - R.derivatives(p.ref, tt)[0], g.r) - \
+        g.Kb * B.sig_smooth(qq - R.derivatives(p.ref, tt)[0], g.p, g.delta)
+    qdd_r = (dqr(t + h, q + h * qd) - dqr(t - h, q - h * qd)) / (2 * h)
+    s = qd - qd_r
+    Y = b.arm.regressor(q, qd, qd_r, qdd_r)
+    expect = Y @ g.theta_nom - g.Lambda * (g.Kc * s + g.k * B.sig(s, g.sigma) + g.k * jnp.clip(s / g.delta, -1, 1))
+    np.testing.assert_allclose(tau, expect, rtol=1e-6, atol=1e-6)
+    del e, ed
+
+
+def test_slotine_li_law_matches_equations():
+    cfg = short_config(**{"run.dtype": "float64"})
+    b, ctrl, g, st, p = _state("slotine_li", cfg)
+    t = jnp.asarray(0.1)
+    q, qd = p.q0 + 0.02, jnp.array([0.1, 0.4])
+    tau, st2, info = ctrl.step(g, st, t, q, qd, p.ref)
+    q_d, qd_d, qdd_d = R.derivatives(p.ref, t)
+    e, ed = q - q_d, qd - qd_d
+    s = ed + g.Lambda_e * e
+    Y = b.arm.regressor(q, qd, qd_d - g.Lambda_e * e, qdd_d - g.Lambda_e * ed)
+    theta = jnp.clip(g.theta_hat0 - ctrl.dt * g.learn.Gamma * (Y.T @ s), g.learn.lower, g.learn.upper)
+    np.testing.assert_allclose(info.theta_hat, theta, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(tau, Y @ theta - g.KD * g.Lambda * s, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["case1_regulation", "case2_tracking"])
+def test_all_controllers_stable_identical_plant_and_reference(case):
+    cfg = short_config(case, horizon=1.5)
+    refs = []
+    for name in NAMES:
+        b, tr, _ = simulate(cfg, name)
+        assert np.all(np.isfinite(tr.record.q)) and np.all(np.isfinite(tr.record.tau)), name
+        assert int(tr.metrics.nonfinite) == 0, name
+        assert np.max(np.abs(tr.record.q - tr.record.q_d)) < 3.0, name
+        refs.append((np.asarray(tr.record.q_d), np.asarray(b.params.plant_params), np.asarray(tr.record.q[0])))
+    for r in refs[1:]:
+        for a, c in zip(refs[0], r):
+            np.testing.assert_array_equal(a, c)

@@ -1,0 +1,96 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ncptc_jax import cli
+from ncptc_jax.config import ConfigError, validate
+
+from helpers import ROOT, raw_config, short_config
+
+BAD = [
+    ({"nclptc.eta": 1.2}, "nclptc.eta", "(0, 1)"),
+    ({"nclptc.lam": 2.0}, "nclptc.lam[0]", "lam > 1 + mu"),
+    ({"ppf.chi_inf": [0.6, 0.02]}, "ppf.chi_inf[0]", "must be < ppf.chi0[0]"),
+    ({"initial.e0": [0.6, -0.02]}, "initial.e0[0]", "outside the initial bounds"),
+    ({"initial.e0": [0.1, -0.02, 0.0]}, "initial.e0", "expected 2 values"),
+    ({"run.horizon": "long"}, "run.horizon", "expected a number"),
+    ({"run.bogus": 1}, "run.bogus", "unknown key"),
+    ({"learning.T_e": 50.0}, "learning.T_e", "<= run.horizon"),
+    ({"controller.tau_max": -1.0}, "controller.tau_max[0]", "out of range"),
+    ({"nclptc.omega": [0.1, 0.1]}, "nclptc.omega[0]", ">= 1/(k(iota-1))"),
+    ({"controller.name": "pid"}, "controller.name", "choose one of"),
+    ({"reference.levels": [[0.0, 0.0]]}, "reference.levels", "rows"),
+    ({"ppf.vartheta": 1.0}, "ppf.vartheta[0]", "(0, 1)"),
+    ({"run.record_every": 3}, "run.record_every", "divide"),
+]
+
+
+@pytest.mark.parametrize("override,field,text", BAD)
+def test_bad_config_names_field_and_range(override, field, text):
+    raw = raw_config()
+    for k, v in override.items():
+        sec, key = k.split(".")
+        raw[sec][key] = v
+    with pytest.raises(ConfigError) as ei:
+        validate(raw)
+    assert ei.value.field == field
+    assert text in str(ei.value)
+
+
+def test_unknown_section_and_missing_field():
+    raw = raw_config()
+    raw["extra"] = {}
+    with pytest.raises(ConfigError, match="unknown section"):
+        validate(raw)
+    raw = raw_config()
+    del raw["ppf"]["T"]
+    with pytest.raises(ConfigError, match="ppf.T: missing required field"):
+        validate(raw)
+
+
+def test_cli_exit_code_2_without_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    text = (ROOT / "configs" / "case1_regulation.toml").read_text().replace("eta = 0.5", "eta = 1.5")
+    bad.write_text(text)
+    r = subprocess.run([sys.executable, "-m", "ncptc_jax.cli", "validate", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "config error: nclptc.eta" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-m", "ncptc_jax.cli", "run", str(bad), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and not (tmp_path / "o").exists()
+
+
+def test_validate_ok(capsys, case1_path, case2_path):
+    assert cli.main(["validate", str(case1_path)]) == 0
+    assert cli.main(["validate", str(case2_path)]) == 0
+
+
+def test_cli_run_writes_outputs(tmp_path):
+    raw = (ROOT / "configs" / "case2_tracking.toml").read_text().replace("horizon = 8.0", "horizon = 0.6")
+    cfgp = tmp_path / "c.toml"
+    cfgp.write_text(raw)
+    assert cli.main(["run", str(cfgp), "--out", str(tmp_path / "r")]) == 0
+    import numpy as np
+
+    z = np.load(tmp_path / "r" / "trajectory.npz")
+    for k, shape in [("t", (600,)), ("q", (600, 2)), ("tau", (600, 2)), ("theta_hat", (600, 7)), ("theta", (7,)),
+                     ("lower", (600, 2)), ("upper", (600, 2)), ("lambda_min", (600,))]:
+        assert z[k].shape == shape
+    m = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    for key in ["ppb_violations", "ppb_min_margin", "settle_time", "rmse", "param_error_final", "param_time_5pct",
+                "Tf_bound", "ie_time", "tau_peak", "tau_tv"]:
+        assert key in m
+    assert m["ppb_violations"] == 0
+    for f in ["errors.png", "parameters.png", "theta_norm.png", "torques.png"]:
+        assert (tmp_path / "r" / "figures" / f).stat().st_size > 1000
+
+
+def test_shipped_two_link_mjcf_matches_generator():
+    from ncptc_jax import two_link as TL
+
+    cfg = short_config()
+    a = cfg["arm"]
+    phys = TL.TwoLinkPhysical(a["m1"], a["m2"], a["l1"], a["l2"], a["lc1"], a["lc2"], a["I1"], a["I2"], a["f1"], a["f2"])
+    assert (ROOT / "ncptc_jax" / "models" / "two_link.xml").read_text() == TL.mjcf(phys)
