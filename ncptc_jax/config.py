@@ -48,8 +48,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "unroll": ("int", 1, _rng(1, 64)),
     },
     "arm": {
-        "kind": ("str", "two_link", ("two_link", "mjcf")),
-        "model": ("str", "", None),
+        "kind": ("str", "two_link", ("two_link",)),
         "m1": ("float", 1.0, POS), "m2": ("float", 0.5, POS),
         "l1": ("float", 0.5, POS), "l2": ("float", 0.5, POS),
         "lc1": ("float", 0.25, POS), "lc2": ("float", 0.25, POS),
@@ -206,17 +205,7 @@ def arm_dof(raw: dict) -> int:
     arm = raw.get("arm", {})
     if not isinstance(arm, dict):
         raise ConfigError("arm", "must be a table")
-    if arm.get("kind", "two_link") == "two_link":
-        return 2
-    from .mjcf import load_arm  # local import: MJCF parsing only when needed
-
-    model = arm.get("model", "")
-    if not isinstance(model, str) or not model:
-        raise ConfigError("arm.model", "required for kind = 'mjcf': a shipped model name or a path")
-    try:
-        return load_arm(model).n
-    except FileNotFoundError as exc:
-        raise ConfigError("arm.model", str(exc)) from None
+    return 2
 
 
 def validate(raw: dict) -> dict:

@@ -68,6 +68,7 @@ class MJXPlant:
     (checked when the plant is built by the config layer)."""
 
     template: Any  # an mjx.Data template (arrays), for init
+    dtype: Any = None  # the controller's dtype; observations are cast to it
     name: str = "mjx"
 
     def init(self, model, q0, qd0):
@@ -76,7 +77,9 @@ class MJXPlant:
         return d
 
     def observe(self, d):
-        return d.qpos, d.qvel
+        if self.dtype is None:
+            return d.qpos, d.qvel
+        return d.qpos.astype(self.dtype), d.qvel.astype(self.dtype)
 
     def step(self, model, d, tau, dt):
         from mujoco import mjx

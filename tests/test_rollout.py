@@ -82,3 +82,13 @@ def test_violation_reported_not_nan():
     assert int(tr.metrics.violations) > 0
     assert np.isfinite(float(tr.metrics.first_violation))
     assert np.all(np.isfinite(tr.record.q)) and np.all(np.isfinite(tr.record.tau))
+
+
+def test_closed_form_and_mjx_plants_agree():
+    """The 2-link arm in closed form (RK4) and as MJCF stepped by mjx.step (RK4)."""
+    c1 = short_config(horizon=0.3, **{"run.dtype": "float64"})
+    c2 = short_config(horizon=0.3, **{"run.dtype": "float64", "plant.kind": "mjx"})
+    _, t1, _ = simulate(c1)
+    _, t2, _ = simulate(c2)
+    np.testing.assert_allclose(t2.record.q, t1.record.q, atol=1e-12)
+    np.testing.assert_allclose(t2.record.tau, t1.record.tau, atol=1e-9)

@@ -1,0 +1,33 @@
+"""MuJoCo MJX as the plant.
+
+`mjx_plant(arm, cfg, phys, dtype)` builds an MJX model of the configured arm (for the
+2-link arm, the MJCF twin of the closed form, `two_link.mjcf`), with the control period as
+its timestep and RK4 as integrator, contacts and constraints disabled (MJX's constraint
+solver is not reverse-differentiable once a model has constraint rows), `impl='jax'`.
+"""
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from . import plants as P
+from . import two_link as TL
+
+
+def mj_model_for(cfg, phys) -> mujoco.MjModel:
+    if cfg["arm"]["kind"] != "two_link":
+        raise NotImplementedError("MJX plants are built for the 2-link arm only in this version")
+    m = mujoco.MjModel.from_xml_string(TL.mjcf(phys))
+    m.opt.timestep = cfg["run"]["dt"]
+    m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    return m
+
+
+def mjx_plant(arm, cfg, phys, dtype):
+    """(MJXPlant, mjx.Model) for the configured arm."""
+    from mujoco import mjx
+
+    m = mj_model_for(cfg, phys)
+    mx = mjx.put_model(m, impl="jax")
+    d = mjx.make_data(mx)
+    return P.MJXPlant(template=d, dtype=dtype), mx
