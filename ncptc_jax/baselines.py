@@ -60,21 +60,11 @@ def _jvp_ref(fn, t, q, qd):
 
 def _implicit_data_step(Gamma, theta_b, Theta_bar, N_bar, c, quadratic: bool):
     """Proximal step of the data term of a composite law (see learning.composite_update):
-    quadratic=True for a Theta^T Gamma eps term (weights 1/(1 + c s^2)),
-    False for a linear eps term (weights 1/(1 + c s))."""
+    quadratic=True for a Theta^T Gamma eps term, False for a linear eps term
+    (z' = kappa (G^1/2 N - S z) in z = G^-1/2 theta)."""
     rg = jnp.sqrt(Gamma)
     S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
-    s, U = jnp.linalg.eigh(S)
-    s = jnp.maximum(s, 0.0)
-    z = U.T @ (theta_b / rg)
-    nz = U.T @ (rg * N_bar)
-    if quadratic:
-        w = 1.0 / (1.0 + c * s**2)
-        z = w * z + c * s * w * nz
-    else:  # z' = kappa (G^1/2 N - S z) in z = G^-1/2 theta
-        w = 1.0 / (1.0 + c * s)
-        z = w * (z + c * nz)
-    return rg * (U @ z)
+    return rg * L.spectral_step(S, c, theta_b / rg, rg * N_bar, quadratic)
 
 
 # ----------------------------------------------------------------------------- learning core

@@ -124,6 +124,14 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "Lambda_e": ("vec_n", 10.0, POS), "KD": ("vec_n", 100.0, POS), "Gamma": ("float", 0.8, POS),
         "kappa": ("float", 1e9, POS),
     },
+    "tuning": {
+        "iters": ("int", 30, _rng(1, 100_000)), "batch": ("int", 8, _rng(1, 1 << 20)),
+        "heldout": ("int", 16, _rng(1, 1 << 20)), "lr": ("float", 0.05, POS), "clip": ("float", 1.0, POS),
+        "grad_mode": ("str", "forward", ("forward", "reverse")), "e0_spread": ("float", 0.5, _rng(0.0, 1.0)),
+        "payload_spread": ("float", 0.2, _rng(0.0, 0.9)), "Tc_floor": ("float", 0.3, POS),
+        "horizon": ("float", 2.0, POS), "w_ise": ("float", 1.0, NONNEG), "w_effort": ("float", 1e-4, NONNEG),
+        "w_tv": ("float", 1e-5, NONNEG), "w_barrier": ("float", 1e-3, NONNEG), "seed": ("int", 1, _rng(0, 2**31 - 1)),
+    },
     "faults": {
         "d_amp": ("vec_n", 0.0, NONNEG), "d_freq": ("vec_n", 0.0, NONNEG), "d_phase": ("vec_n", 0.0, None),
         "d_bias": ("vec_n", 0.0, None), "noise_q": ("vec_n", 0.0, NONNEG), "noise_qd": ("vec_n", 0.0, NONNEG),
@@ -133,7 +141,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     },
 }
 
-OPTIONAL_SECTIONS = {"ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning", "faults", "nclptc", "learning"}
+OPTIONAL_SECTIONS = {"tuning", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning", "faults", "nclptc", "learning"}
 
 
 def _fmt_range(c):

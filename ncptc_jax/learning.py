@@ -14,6 +14,7 @@ Discrete-time formulation (dt fixed):
 """
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -192,6 +193,56 @@ def project(g: LearningGains, theta_hat):
     return jnp.clip(theta_hat, g.lower, g.upper)
 
 
+def _step_weights(s, c, quadratic):
+    """(f1, f2) of the proximal step: quadratic eps term: 1/(1 + c s^2), c s/(1 + c s^2);
+    linear eps term: 1/(1 + c s), c/(1 + c s)."""
+    if quadratic:
+        d = 1.0 + c * s**2
+        return 1.0 / d, c * s / d
+    d = 1.0 + c * jnp.maximum(s, 0.0)
+    return 1.0 / d, c / d
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def spectral_step(S, c, v1, v2, quadratic=True):
+    """y = f1(S) v1 + f2(S) v2 for the symmetric PSD matrix S (m, m), f1, f2 of
+    _step_weights, via eigh. Its JVP uses the Daleckii-Krein divided differences, so
+    derivatives stay finite when eigenvalues coincide (S = 0 at t = 0) where eigh's own
+    JVP divides by zero."""
+    s, U = jnp.linalg.eigh(S)
+    f1, f2 = _step_weights(s, c, quadratic)
+    return U @ (f1 * (U.T @ v1) + f2 * (U.T @ v2))
+
+
+def _divided(f, fp, s):
+    ds = s[:, None] - s[None, :]
+    close = jnp.abs(ds) <= 1e-9 * (1.0 + jnp.abs(s[:, None]) + jnp.abs(s[None, :]))
+    safe = jnp.where(close, 1.0, ds)
+    mid = 0.5 * (s[:, None] + s[None, :])
+    return jnp.where(close, fp(mid), (f[:, None] - f[None, :]) / safe)
+
+
+@spectral_step.defjvp
+def _spectral_step_jvp(quadratic, primals, tangents):
+    S, c, v1, v2 = primals
+    dS, dc, dv1, dv2 = tangents
+    s, U = jnp.linalg.eigh(S)
+    f1, f2 = _step_weights(s, c, quadratic)
+    a1, a2 = U.T @ v1, U.T @ v2
+    y = U @ (f1 * a1 + f2 * a2)
+    g1 = lambda x: _step_weights(x, c, quadratic)[0]
+    g2 = lambda x: _step_weights(x, c, quadratic)[1]
+    d1 = jax.vmap(jax.grad(g1))
+    d2 = jax.vmap(jax.grad(g2))
+    shape_fp = lambda d: (lambda x: d(x.ravel()).reshape(x.shape))
+    F1 = _divided(f1, shape_fp(d1), s)
+    F2 = _divided(f2, shape_fp(d2), s)
+    dSu = U.T @ (0.5 * (dS + dS.T)) @ U
+    dc1, dc2 = jax.jvp(lambda cc: _step_weights(s, cc, quadratic), (c,), (dc,))[1]
+    dy_u = (F1 * dSu) @ a1 + (F2 * dSu) @ a2 + f1 * (U.T @ dv1) + f2 * (U.T @ dv2) + dc1 * a1 + dc2 * a2
+    return y, U @ dy_u
+
+
 def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt, step: str = "implicit"):
     """One step of the composite learning law (27), corrected sign (spec §7):
 
@@ -221,15 +272,10 @@ def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt
     elif step == "implicit":
         rg = jnp.sqrt(G)
         S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
-        s, U = jnp.linalg.eigh(S)
-        c = dt * kap
-        w = 1.0 / (1.0 + c * s**2)
-        z = U.T @ (theta_hat / rg)  # theta in the eigen-coordinates of S
-        nz = U.T @ (rg * N_bar)  # the data term: S z* = nz at the least-squares solution
-        tz = U.T @ (rg * track)
-        # w (z - dt tz) + (1 - w) nz / s, written without cancellation: (1 - w)/s = c s w
-        z_new = w * (z - dt * tz) + c * s * w * nz
-        new = rg * (U @ z_new)
+        # in z = G^-1/2 theta: z+ = w (z - dt t) + c s w n, with w = 1/(1 + c s^2) per
+        # eigen-direction of S, n = G^1/2 N_bar, t = G^1/2 Y^T sigma; no large terms cancel
+        z_new = spectral_step(S, dt * kap, theta_hat / rg - dt * rg * track, rg * N_bar, True)
+        new = rg * z_new
     else:
         raise ValueError(f"learning step must be 'implicit' or 'explicit', got {step!r}")
     return project(g, new), eps

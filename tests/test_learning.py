@@ -114,3 +114,20 @@ def test_paper_case_converges():
     err = np.linalg.norm(th - b.theta, axis=1) / np.linalg.norm(b.theta)
     assert err[-1] < 0.05
     assert int(traj.metrics.violations) == 0
+
+
+def test_spectral_step_jvp_finite_at_degenerate_and_matches_fd():
+    rng = np.random.default_rng(5)
+    m = 5
+    v1, v2 = jnp.asarray(rng.normal(size=m)), jnp.asarray(rng.normal(size=m))
+    A = rng.normal(size=(m, m))
+    for S in [jnp.zeros((m, m)), jnp.eye(m) * 0.3, jnp.asarray(A @ A.T)]:
+        dS = jnp.asarray(rng.normal(size=(m, m)))
+        dS = dS + dS.T
+        for quad in (True, False):
+            f = lambda x: L.spectral_step(S + x * dS, 2.0 + x, v1 + x * v2, v2, quad)
+            _, tan = jax.jvp(f, (0.0,), (1.0,))
+            h = 1e-6
+            fd = (f(h) - f(-h)) / (2 * h)
+            assert np.all(np.isfinite(tan))
+            np.testing.assert_allclose(tan, fd, rtol=1e-5, atol=1e-6)

@@ -1,0 +1,163 @@
+"""`ncptc tune CONFIG --out DIR [--resume]`: gradient tuning with optax, checkpointed
+atomically every iteration, with a random-search baseline at the same rollout budget."""
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+from ncptc_jax import build as B
+from ncptc_jax import config as C
+from ncptc_jax import references as R
+from ncptc_jax import rollout as RO
+from ncptc_jax.io import atomic_write_json, atomic_write_text
+
+from . import tuner as T
+
+
+def to_toml(d: dict) -> str:
+    """Minimal TOML writer for configs (tables of scalars, strings, lists)."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple, np.ndarray)):
+            return "[" + ", ".join(val(x) for x in list(v)) + "]"
+        if isinstance(v, (float, np.floating)):
+            return repr(float(v)) if np.isfinite(v) else ("inf" if v > 0 else "-inf")
+        return str(v)
+    out = []
+    for sec, tab in d.items():
+        out.append(f"[{sec}]")
+        for k, v in tab.items():
+            out.append(f"{k} = {val(v)}")
+        out.append("")
+    return "\n".join(out)
+
+
+def _finite_list(x):
+    a = np.asarray(x)
+    if a.dtype.kind == "f":
+        a = np.where(np.isfinite(a), a, 0.0)
+    return a.tolist()
+
+
+def setup(cfg):
+    tc = cfg["tuning"]
+    spec = T.TuneSpec(Tc_floor=tc["Tc_floor"], w_ise=tc["w_ise"], w_effort=tc["w_effort"], w_tv=tc["w_tv"],
+                      w_barrier=tc["w_barrier"])
+    cfg = copy.deepcopy(cfg)
+    cfg["run"]["horizon"] = tc["horizon"]
+    cfg["run"]["record_every"] = int(round(tc["horizon"] / cfg["run"]["dt"]))
+    cfg["learning"]["T_e"] = min(cfg["learning"]["T_e"], tc["horizon"])
+    b = B.build(cfg, "nclptc")
+    q_d0 = R.derivatives(b.params.ref, jnp.asarray(0.0, b.params.q0.dtype))[0]
+    key = jax.random.PRNGKey(tc["seed"])
+    ktr, kho = jax.random.split(key)
+    train = T.make_batch(b.params, tc["batch"], ktr, tc["e0_spread"], tc["payload_spread"], q_d0)
+    held = T.make_batch(b.params, tc["heldout"], kho, tc["e0_spread"], tc["payload_spread"], q_d0)
+    return cfg, b, spec, train, held
+
+
+def tuned_config(raw, u, spec):
+    c = {k: float(v) for k, v in T.constrained(u, spec).items()}
+    raw = copy.deepcopy(raw)
+    n = len(raw["ppf"]["chi0"])
+    raw["nclptc"].update(k=[c["k"]] * n, mu=[c["mu"]] * n, lam=[c["lam"]] * n, omega=[c["omega"]] * n, Tc=c["Tc"])
+    raw["nclptc"].pop("omega_factor", None)
+    raw["learning"]["Gamma"] = float(raw["learning"]["Gamma"]) * c["Gamma"]
+    raw.pop("tuning", None)
+    return raw
+
+
+def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
+    cfg, b, spec, train, held = setup(cfg)
+    tc = cfg["tuning"]
+    iters = iters or tc["iters"]  # stop after this many iterations (the schedule spans tuning.iters)
+    scn = b.scenario
+    cost_tr = jax.jit(T.make_cost(scn, train, spec))
+    cost_ho = jax.jit(T.make_cost(scn, held, spec))
+    vg = jax.jit(T.value_and_grad(T.make_cost(scn, train, spec), tc["grad_mode"]))
+    sched = optax.cosine_decay_schedule(tc["lr"], max(tc["iters"], 1), alpha=0.1)
+    # a step whose cost or gradient is not finite (a diverged rollout) is skipped
+    opt = optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(tc["clip"]), optax.adam(sched)), 10**9)
+    u0 = {k: jnp.asarray(v, b.dtype) for k, v in T.init_u(b.params.gains, spec).items()}
+    ckpt = out / "checkpoint.json"
+    if resume and ckpt.exists():
+        st = json.loads(ckpt.read_text())
+        u = {k: jnp.asarray(v, b.dtype) for k, v in st["u"].items()}
+        ref_leaves, treedef = jax.tree_util.tree_flatten(opt.init(u0))
+        leaves = [jnp.asarray(x, dtype=r.dtype) for x, r in zip(st["opt_leaves"], ref_leaves)]
+        opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
+        history, start, rollouts = st["history"], st["iter"], st["rollouts_used"]
+    else:
+        u, opt_state, history, start, rollouts = u0, opt.init(u0), [], 0, 0
+    p = len(u0)
+    per_iter = tc["batch"] * ((p + 1) if tc["grad_mode"] == "forward" else 2)
+    t0 = time.perf_counter()
+    bar = tqdm(range(start, iters), desc="tune", disable=not progress, initial=start, total=iters)
+    for it in bar:
+        v, met, g = vg(u)
+        om, io = T.margins(u, spec)
+        history.append({"iter": it, "cost": float(v) if np.isfinite(float(v)) else None, **{k: float(x) for k, x in T.constrained(u, spec).items()},
+                        "omega_margin": om, "iota_margin": io})
+        upd, opt_state = opt.update(g, opt_state, u)
+        u = optax.apply_updates(u, upd)
+        rollouts += per_iter
+        bar.set_postfix(cost=f"{float(v):.4g}")
+        leaves = jax.tree_util.tree_leaves(opt_state)
+        atomic_write_json(ckpt, {"iter": it + 1, "u": {k: float(x) for k, x in u.items()},
+                                 "opt_leaves": [_finite_list(x) for x in leaves], "history": history,
+                                 "rollouts_used": rollouts})
+    wall = time.perf_counter() - t0
+    final_tr = float(cost_tr(u)[0])
+    init_tr = float(cost_tr(u0)[0])
+    ho_final, ho_met = cost_ho(u)
+    ho_init = float(cost_ho(u0)[0])
+    # black box at equal budget: random search around the start, batch evaluations
+    n_eval = max(1, rollouts // tc["batch"])
+    key = jax.random.PRNGKey(tc["seed"] + 7)
+    best_u, best_c = u0, init_tr
+    for i in range(n_eval):
+        key, sub = jax.random.split(key)
+        noise = jax.random.normal(sub, (p,), b.dtype)
+        cand = {k: u0[k] + 0.7 * noise[j] for j, k in enumerate(sorted(u0))}
+        c = float(cost_tr(cand)[0])
+        if np.isfinite(c) and c < best_c:
+            best_u, best_c = cand, c
+    bb_ho = float(cost_ho(best_u)[0])
+    fin = lambda x: float(x) if np.isfinite(float(x)) else None
+    result = {
+        "history": history, "train_initial_cost": fin(init_tr), "train_final_cost": fin(final_tr),
+        "heldout_initial_cost": fin(ho_init), "heldout_final_cost": fin(ho_final),
+        "heldout_ppb_violations": int(np.sum(np.asarray(ho_met.violations))),
+        "heldout_tau_peak": float(np.max(np.asarray(ho_met.tau_peak))),
+        "rollouts_used": rollouts, "grad_mode": tc["grad_mode"], "wall_time_s": wall,
+        "device": str(jax.devices()[0].device_kind),
+        "blackbox": {"method": "random_search", "rollouts_used": n_eval * tc["batch"], "heldout_cost": fin(bb_ho),
+                     "train_cost": fin(best_c)},
+        "final_gains": {k: float(x) for k, x in T.constrained(u, spec).items()},
+    }
+    atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u, spec)))
+    atomic_write_json(out / "tuning.json", result)
+    return result
+
+
+def main(args):
+    cfg = C.load(args.config)
+    if cfg["controller"]["name"] != "nclptc":
+        raise C.ConfigError("controller.name", "the tuner tunes 'nclptc' in this version")
+    res = run_tuning(cfg, Path(args.out), resume=args.resume, iters=args.iters)
+    print(f"train {res['train_initial_cost']} -> {res['train_final_cost']}; held-out "
+          f"{res['heldout_initial_cost']} -> {res['heldout_final_cost']} "
+          f"(random search at equal budget: {res['blackbox']['heldout_cost']}); "
+          f"held-out violations {res['heldout_ppb_violations']} -> {args.out}/tuning.json")
+    return 0

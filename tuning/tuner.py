@@ -1,0 +1,147 @@
+"""Gradient-based gain tuning of NCLPTC through batched rollouts (spec §10).
+
+Decision variables u (unconstrained, a pytree of scalars) map to gains that satisfy the
+predefined-time constraints *by construction* at every iterate:
+
+    k     = k_min + softplus(u_k)
+    mu    = mu_min + softplus(u_mu)
+    lam   = (1 + mu) (1 + iota_margin_min + softplus(u_l))      ->  iota = lam/(1+mu) > 1
+    omega = bound(k, lam, mu) + softplus(u_w)                   ->  omega >= 1/(k(iota-1)) + e^{lam/2e}/k
+    Tc    = Tc_floor + softplus(u_tc)                           ->  Tc >= user floor
+    Gamma = Gamma_0 exp(u_g)  (a multiplier of the configured per-parameter Gamma)
+
+The cost is the batch mean of weighted streaming metrics of each rollout (ISE, effort,
+total variation of tau, a barrier on the performance-bound margin); torques are limited
+by `controller.tau_max` inside the loop. Gradients: forward mode (jax.jacfwd over the few
+decision variables: p rollouts' work, no per-step memory) or reverse mode (jax.grad
+through the scan).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ncptc_jax import rollout as RO
+from ncptc_jax.sliding import omega_bound
+
+
+class TuneSpec(NamedTuple):
+    k_min: float = 0.1
+    mu_min: float = 0.05
+    iota_margin_min: float = 1e-3
+    Tc_floor: float = 0.3
+    w_ise: float = 1.0
+    w_effort: float = 1e-4
+    w_tv: float = 1e-5
+    w_barrier: float = 1e-3
+    barrier_level: float = 0.05
+
+
+def softplus_inv(y):
+    y = np.asarray(y, dtype=np.float64)
+    return np.where(y > 30, y, np.log(np.expm1(np.maximum(y, 1e-12))))
+
+
+def init_u(gains, spec: TuneSpec):
+    """Unconstrained variables reproducing the given gains (joint-averaged scalars)."""
+    smc = gains.smc
+    k = float(np.mean(smc.k))
+    mu = float(np.mean(smc.mu))
+    lam = float(np.mean(smc.lam))
+    om = float(np.mean(smc.omega))
+    iota = lam / (1 + mu)
+    bound = float(omega_bound(k, lam, mu))
+    return {
+        "k": float(softplus_inv(max(k - spec.k_min, 1e-6))),
+        "mu": float(softplus_inv(max(mu - spec.mu_min, 1e-6))),
+        "lam": float(softplus_inv(max(iota - 1 - spec.iota_margin_min, 1e-6))),
+        "omega": float(softplus_inv(max(om - bound, 1e-6))),
+        "Tc": float(softplus_inv(max(float(gains.Tc) - spec.Tc_floor, 1e-6))),
+        "Gamma": 0.0,
+    }
+
+
+def constrained(u, spec: TuneSpec):
+    """Scalars (k, mu, lam, omega, Tc, Gamma multiplier) from u; constraints hold exactly."""
+    sp = jax.nn.softplus
+    k = spec.k_min + sp(u["k"])
+    mu = spec.mu_min + sp(u["mu"])
+    lam = (1.0 + mu) * (1.0 + spec.iota_margin_min + sp(u["lam"]))
+    omega = omega_bound(k, lam, mu) + sp(u["omega"])
+    Tc = spec.Tc_floor + sp(u["Tc"])
+    return dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=jnp.exp(u["Gamma"]))
+
+
+def apply(gains, u, spec: TuneSpec):
+    c = constrained(u, spec)
+    dt = gains.smc.k.dtype
+    full = lambda v: jnp.full(gains.smc.k.shape, v, dtype=dt)
+    smc = gains.smc._replace(k=full(c["k"]), mu=full(c["mu"]), lam=full(c["lam"]), omega=full(c["omega"]))
+    learn = gains.learn._replace(Gamma=gains.learn.Gamma * c["Gamma"].astype(dt), Tc=c["Tc"].astype(dt))
+    return gains._replace(smc=smc, Tc=c["Tc"].astype(dt), learn=learn)
+
+
+def margins(u, spec: TuneSpec):
+    """(omega_margin, iota_margin) as the tuning.json reports them."""
+    c = constrained(u, spec)
+    iota = c["lam"] / (1 + c["mu"])
+    om = c["omega"] - (1.0 / (c["k"] * (iota - 1.0)) + jnp.exp(c["lam"] / (2 * math.e)) / c["k"])
+    return float(om), float(iota - 1.0)
+
+
+def rollout_cost(metrics: RO.Metrics, spec: TuneSpec):
+    """Scalar cost of one rollout from its streaming metrics."""
+    barrier = jax.nn.softplus((spec.barrier_level - metrics.min_margin) / spec.barrier_level * 5.0)
+    return (spec.w_ise * jnp.sum(metrics.ise) + spec.w_effort * jnp.sum(metrics.effort)
+            + spec.w_tv * jnp.sum(metrics.tau_tv) + spec.w_barrier * barrier)
+
+
+def make_cost(scn, batch_params, spec: TuneSpec):
+    """cost(u) = mean over the batch (vmapped rollouts) of rollout_cost."""
+    roll = jax.vmap(lambda p: RO.rollout(scn, p).metrics)
+
+    def cost(u):
+        p = batch_params._replace(gains=jax.vmap(lambda g: apply(g, u, spec))(batch_params.gains))
+        met = roll(p)
+        return jnp.mean(jax.vmap(lambda m: rollout_cost(m, spec))(met)), met
+
+    return cost
+
+
+def value_and_grad(cost, mode: str):
+    """(value, aux, grad) with forward ('forward', jacfwd) or reverse ('reverse') mode."""
+    if mode == "reverse":
+        vg = jax.value_and_grad(cost, has_aux=True)
+
+        def f(u):
+            (v, aux), g = vg(u)
+            return v, aux, g
+        return f
+    if mode != "forward":
+        raise ValueError("grad mode must be 'forward' or 'reverse'")
+
+    def inner(uu):
+        v, aux = cost(uu)
+        return v, (v, aux)
+
+    def fwd(u):
+        g, (v, aux) = jax.jacfwd(inner, has_aux=True)(u)
+        return v, aux, g
+    return fwd
+
+
+def make_batch(params, n: int, key, e0_spread: float, payload_spread: float, q_d0):
+    """A batch of n RolloutParams: initial errors scaled by U(1 - s, 1) and payload
+    (plant parameters) scaled by U(1 - p, 1 + p)."""
+    k1, k2 = jax.random.split(key)
+    e0 = params.q0 - q_d0
+    sc = jax.random.uniform(k1, (n, 1), minval=1.0 - e0_spread, maxval=1.0, dtype=params.q0.dtype)
+    pay = jax.random.uniform(k2, (n, 1), minval=1.0 - payload_spread, maxval=1.0 + payload_spread,
+                             dtype=params.q0.dtype)
+    b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), params)
+    return b._replace(q0=q_d0[None] + sc * e0[None], plant_params=params.plant_params[None] * pay,
+                      plant_params_after=params.plant_params_after[None] * pay)
