@@ -1,0 +1,265 @@
+"""Any serial (or tree) arm of hinge and slide joints from MJCF, with its regressor derived
+automatically and exactly.
+
+The dynamics are written as a Lagrangian *linear in the parameters*: per body the 10
+standard inertial parameters pi_b = [m, m c (3), I_o (6: xx, xy, xz, yy, yz, zz)] in the
+body frame about the body origin, per degree of freedom the armature and the viscous
+damping. With v, w the body-frame linear (origin) and angular velocities,
+
+    T = sum_b 1/2 m |v|^2 + v . (w x h) + 1/2 w^T I_o w  +  sum_j 1/2 a_j qd_j^2,
+    V = -sum_b g . (m o_b + R_b h),                         h = m c,
+
+so that p(q, x) = dT/dqd (q, x) = H(q) x, g(q) = dV/dq, and with the Christoffel form of C
+
+    (C(q, qd) v)_i = 1/2 [ (H_dot v)_i + ((sum_j v_j dH/dq_j) qd)_i - d/dq_i (v^T H qd) ],
+
+the inverse dynamics tau(pi) = H a + C(q, qd) v + D qd + g is linear in pi and the regressor
+is its exact Jacobian, `jax.jacfwd` over pi. Everything is in MuJoCo's conventions, so with
+v = qd it equals `mj_inverse`'s qfrc_inverse (tested).
+
+Base parameters: Y stacked over random states, column-pivoted QR (scipy), rank at
+`rtol * |R_00|`; Y theta = Y_base theta_base exactly.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+MODELS = Path(__file__).resolve().parent / "models"
+
+
+def _quat_to_mat(q):
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _axis_angle(axis, angle):
+    """Rotation matrix about a unit axis (Rodrigues), jnp."""
+    K = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * (K @ K)
+
+
+def _unskew(S):
+    return jnp.array([S[2, 1] - S[1, 2], S[0, 2] - S[2, 0], S[1, 0] - S[0, 1]]) * 0.5
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MJCFArm:
+    """Static kinematic structure read from an MjModel (numpy constants) and the true
+    parameters. Implements the arm protocol: n, m, regressor(q, qd, v, a), mass_matrix,
+    bias (over the *base* parameters) and full_regressor over all parameters."""
+
+    xml: str
+    name: str
+    n: int
+    parent: tuple  # per body (1..nbody-1) its parent body index (0 = world)
+    body_pos: np.ndarray
+    body_rot: np.ndarray
+    jnt_dof: tuple  # per body: dof index or -1
+    jnt_type: tuple  # per body: 'hinge' | 'slide' | None
+    jnt_axis: np.ndarray
+    jnt_pos: np.ndarray
+    gravity: np.ndarray
+    theta_full: np.ndarray  # (10 nb + 2 n,)
+    base_idx: np.ndarray  # (r,) independent columns
+    base_map: np.ndarray  # (r, m_full): theta_base = base_map @ theta_full
+    theta_base: np.ndarray
+    param_names_full: tuple
+    qpos0: np.ndarray
+
+    @property
+    def m(self) -> int:
+        return int(len(self.base_idx))
+
+    @property
+    def m_full(self) -> int:
+        return int(len(self.theta_full))
+
+    @property
+    def param_names(self):
+        return tuple(f"base{i}({self.param_names_full[j]})" for i, j in enumerate(self.base_idx))
+
+    # -------------------------------------------------------------- dynamics in pi
+    def _fk(self, q):
+        """World rotations and origins of bodies 1..nb, as lists."""
+        R_w = [jnp.eye(3, dtype=q.dtype)]
+        o_w = [jnp.zeros(3, dtype=q.dtype)]
+        for b in range(len(self.parent)):
+            p = self.parent[b]
+            Rp, op = R_w[p], o_w[p]
+            Rb = jnp.asarray(self.body_rot[b], q.dtype)
+            pos = jnp.asarray(self.body_pos[b], q.dtype)
+            R, o = Rp @ Rb, op + Rp @ pos
+            if self.jnt_type[b] == "hinge":
+                ax = jnp.asarray(self.jnt_axis[b], q.dtype)
+                anchor = jnp.asarray(self.jnt_pos[b], q.dtype)
+                Rj = _axis_angle(ax, q[self.jnt_dof[b]])
+                o = o + R @ (anchor - Rj @ anchor)
+                R = R @ Rj
+            elif self.jnt_type[b] == "slide":
+                ax = jnp.asarray(self.jnt_axis[b], q.dtype)
+                o = o + R @ (ax * q[self.jnt_dof[b]])
+            R_w.append(R)
+            o_w.append(o)
+        return R_w[1:], o_w[1:]
+
+    def _kinetic(self, pi, q, qd):
+        nb = len(self.parent)
+        (Rs, os), (Rds, ods) = jax.jvp(self._fk, (q,), (qd,))
+        T = 0.0
+        for b in range(nb):
+            P = pi[10 * b:10 * b + 10]
+            R, Rd, od = Rs[b], Rds[b], ods[b]
+            v = R.T @ od
+            w = _unskew(R.T @ Rd)
+            m, h = P[0], P[1:4]
+            I = jnp.array([[P[4], P[5], P[6]], [P[5], P[7], P[8]], [P[6], P[8], P[9]]])
+            T = T + 0.5 * m * (v @ v) + v @ jnp.cross(w, h) + 0.5 * w @ I @ w
+        arm = pi[10 * nb:10 * nb + self.n]
+        return T + 0.5 * jnp.sum(arm * qd**2)
+
+    def _potential(self, pi, q):
+        Rs, os = self._fk(q)
+        g = jnp.asarray(self.gravity, q.dtype)
+        V = 0.0
+        for b in range(len(self.parent)):
+            P = pi[10 * b:10 * b + 10]
+            V = V - g @ (P[0] * os[b] + Rs[b] @ P[1:4])
+        return V
+
+    def inverse_dynamics(self, pi, q, qd, v, a):
+        """H(q) a + C(q, qd) v + D qd + g(q), (n,), linear in pi (m_full,)."""
+        nb = len(self.parent)
+        p = lambda qq, x: jax.grad(lambda xx: self._kinetic(pi, qq, xx))(x)  # = H(qq) x
+        Ha = p(q, a)
+        Hdot_v = jax.jvp(lambda qq: p(qq, v), (q,), (qd,))[1]
+        dHv_qd = jax.jvp(lambda qq: p(qq, qd), (q,), (v,))[1]
+        grad_vHqd = jax.grad(lambda qq: v @ p(qq, qd))(q)
+        Cv = 0.5 * (Hdot_v + dHv_qd - grad_vHqd)
+        grav = jax.grad(lambda qq: self._potential(pi, qq))(q)
+        damp = pi[10 * nb + self.n:10 * nb + 2 * self.n] * qd
+        return Ha + Cv + damp + grav
+
+    def full_regressor(self, q, qd, v, a):
+        """(n, m_full) exact Jacobian of inverse_dynamics in pi (it is linear in pi)."""
+        z = jnp.zeros(self.m_full, dtype=q.dtype)
+        return jax.jacfwd(lambda pi: self.inverse_dynamics(pi, q, qd, v, a))(z)
+
+    def regressor(self, q, qd, v, a):
+        """(n, r) base regressor: regressor @ theta_base = H a + C v + D qd + g."""
+        return self.full_regressor(q, qd, v, a)[:, self.base_idx]
+
+    def mass_matrix(self, theta_base, q):
+        z = jnp.zeros_like(q)
+        f = lambda a: self.regressor(q, z, z, a) @ theta_base
+        return jax.jacfwd(f)(z)
+
+    def bias(self, theta_base, q, qd):
+        return self.regressor(q, qd, qd, jnp.zeros_like(q)) @ theta_base
+
+
+def _model_from(source):
+    s = str(source)
+    if s.lstrip().startswith("<"):
+        return mujoco.MjModel.from_xml_string(s), s, "inline"
+    path = Path(s)
+    if not path.suffix:
+        path = MODELS / f"{s}.xml"
+    if not path.exists():
+        shipped = sorted(p.stem for p in MODELS.glob("*.xml"))
+        raise FileNotFoundError(f"no MJCF model {s!r}; shipped models: {shipped} (or give a path)")
+    return mujoco.MjModel.from_xml_path(str(path)), path.read_text(), path.stem
+
+
+def inertial_params(m: mujoco.MjModel) -> np.ndarray:
+    """(nb, 10) standard parameters per body 1..nbody-1 in MuJoCo's model."""
+    out = []
+    for b in range(1, m.nbody):
+        mass = m.body_mass[b]
+        c = m.body_ipos[b]
+        Ri = _quat_to_mat(m.body_iquat[b])
+        Ic = Ri @ np.diag(m.body_inertia[b]) @ Ri.T
+        Io = Ic + mass * (np.dot(c, c) * np.eye(3) - np.outer(c, c))
+        out.append([mass, *(mass * c), Io[0, 0], Io[0, 1], Io[0, 2], Io[1, 1], Io[1, 2], Io[2, 2]])
+    return np.asarray(out)
+
+
+def base_parameters(full_regressor, m_full, n, rng, samples=60, rtol=1e-8):
+    """(idx, map) from column-pivoted QR of the regressor stacked over random states."""
+    import scipy.linalg
+
+    rows = []
+    f = jax.jit(full_regressor)
+    for _ in range(samples):
+        q, qd, v, a = (jnp.asarray(rng.uniform(-np.pi, np.pi, n)) for _ in range(4))
+        rows.append(np.asarray(f(q, qd, v, a)))
+    W = np.concatenate(rows, 0)
+    Q, R, P = scipy.linalg.qr(W, mode="economic", pivoting=True)
+    d = np.abs(np.diag(R))
+    r = int(np.sum(d > rtol * d[0]))
+    idx = P[:r]
+    dep = P[r:]
+    # W[:, dep] = W[:, idx] K  with K = R1^-1 R2
+    K = np.linalg.solve(R[:r, :r], R[:r, r:]) if len(dep) else np.zeros((r, 0))
+    M = np.zeros((r, m_full))
+    M[np.arange(r), idx] = 1.0
+    M[:, dep] = K
+    return idx, M
+
+
+@functools.lru_cache(maxsize=16)
+def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
+    """Build an MJCFArm from a shipped model name ('vp6242', 'panda', 'two_link'), a path
+    or an XML string. Hinge and slide joints; at most one joint per body."""
+    m, xml, name = _model_from(source)
+    nb = m.nbody - 1
+    parent, jdof, jtype, jaxis, jpos, bpos, brot = [], [], [], [], [], [], []
+    for b in range(1, m.nbody):
+        parent.append(int(m.body_parentid[b]))
+        bpos.append(np.array(m.body_pos[b]))
+        brot.append(_quat_to_mat(m.body_quat[b]))
+        nj = int(m.body_jntnum[b])
+        if nj > 1:
+            raise ValueError(f"body {b} has {nj} joints; one joint per body is supported")
+        if nj == 1:
+            j = int(m.body_jntadr[b])
+            t = int(m.jnt_type[j])
+            if t == mujoco.mjtJoint.mjJNT_HINGE:
+                jtype.append("hinge")
+            elif t == mujoco.mjtJoint.mjJNT_SLIDE:
+                jtype.append("slide")
+            else:
+                raise ValueError(f"joint {j}: only hinge and slide joints are supported")
+            jdof.append(int(m.jnt_dofadr[j]))
+            ax = np.array(m.jnt_axis[j])
+            jaxis.append(ax / np.linalg.norm(ax))
+            jpos.append(np.array(m.jnt_pos[j]))
+        else:
+            jtype.append(None)
+            jdof.append(-1)
+            jaxis.append(np.zeros(3))
+            jpos.append(np.zeros(3))
+    n = m.nv
+    theta_full = np.concatenate([inertial_params(m).ravel(), m.dof_armature, m.dof_damping])
+    names = []
+    for b in range(1, m.nbody):
+        bn = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}"
+        names += [f"{bn}.{k}" for k in ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz")]
+    names += [f"armature{j}" for j in range(n)] + [f"damping{j}" for j in range(n)]
+    proto = MJCFArm(xml, name, n, tuple(parent), np.array(bpos), np.array(brot), tuple(jdof), tuple(jtype),
+                    np.array(jaxis), np.array(jpos), np.array(m.opt.gravity), theta_full,
+                    np.arange(len(theta_full)), np.eye(len(theta_full)), theta_full, tuple(names),
+                    np.array(m.qpos0))
+    with jax.enable_x64(True):  # rank decisions in float64 whatever the run's dtype
+        idx, M = base_parameters(proto.full_regressor, len(theta_full), n, np.random.default_rng(0), rtol=rtol)
+    return dataclasses.replace(proto, base_idx=idx, base_map=M, theta_base=M @ theta_full)
