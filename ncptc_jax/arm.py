@@ -13,8 +13,10 @@ so that p(q, x) = dT/dqd (q, x) = H(q) x, g(q) = dV/dq, and with the Christoffel
 
     (C(q, qd) v)_i = 1/2 [ (H_dot v)_i + ((sum_j v_j dH/dq_j) qd)_i - d/dq_i (v^T H qd) ],
 
-the inverse dynamics tau(pi) = H a + C(q, qd) v + D qd + g is linear in pi and the regressor
-is its exact Jacobian, `jax.jacfwd` over pi. Everything is in MuJoCo's conventions, so with
+the inverse dynamics tau(pi) = H a + C(q, qd) v + D qd + g is linear in pi. Writing
+T = pi . k(q, qd) and V = pi . u(q) with kinematic feature vectors k, u, the regressor is
+the same Euler-Lagrange expression applied to the features (`full_regressor`): exact, and
+built from n-dimensional Jacobians only. Everything is in MuJoCo's conventions, so with
 v = qd it equals `mj_inverse`'s qfrc_inverse (tested).
 
 Base parameters: Y stacked over random states, column-pivoted QR (scipy), rank at
@@ -113,51 +115,71 @@ class MJCFArm:
             o_w.append(o)
         return R_w[1:], o_w[1:]
 
-    def _kinetic(self, pi, q, qd):
+    def _features_T(self, q, qd):
+        """Kinetic-energy features k (m_full,): T = pi . k(q, qd)."""
         nb = len(self.parent)
-        (Rs, os), (Rds, ods) = jax.jvp(self._fk, (q,), (qd,))
-        T = 0.0
+        (Rs, _), (Rds, ods) = jax.jvp(self._fk, (q,), (qd,))
+        feats = []
         for b in range(nb):
-            P = pi[10 * b:10 * b + 10]
             R, Rd, od = Rs[b], Rds[b], ods[b]
             v = R.T @ od
             w = _unskew(R.T @ Rd)
-            m, h = P[0], P[1:4]
-            I = jnp.array([[P[4], P[5], P[6]], [P[5], P[7], P[8]], [P[6], P[8], P[9]]])
-            T = T + 0.5 * m * (v @ v) + v @ jnp.cross(w, h) + 0.5 * w @ I @ w
-        arm = pi[10 * nb:10 * nb + self.n]
-        return T + 0.5 * jnp.sum(arm * qd**2)
+            feats.append(jnp.concatenate([
+                0.5 * (v @ v)[None], jnp.cross(v, w),
+                jnp.stack([0.5 * w[0] ** 2, w[0] * w[1], w[0] * w[2], 0.5 * w[1] ** 2, w[1] * w[2], 0.5 * w[2] ** 2]),
+            ]))
+        feats.append(0.5 * qd**2)  # armature
+        feats.append(jnp.zeros_like(qd))  # damping does not enter T
+        return jnp.concatenate(feats)
 
-    def _potential(self, pi, q):
+    def _features_V(self, q):
+        """Potential-energy features u (m_full,): V = pi . u(q)."""
         Rs, os = self._fk(q)
         g = jnp.asarray(self.gravity, q.dtype)
-        V = 0.0
+        feats = []
         for b in range(len(self.parent)):
-            P = pi[10 * b:10 * b + 10]
-            V = V - g @ (P[0] * os[b] + Rs[b] @ P[1:4])
-        return V
-
-    def inverse_dynamics(self, pi, q, qd, v, a):
-        """H(q) a + C(q, qd) v + D qd + g(q), (n,), linear in pi (m_full,)."""
-        nb = len(self.parent)
-        p = lambda qq, x: jax.grad(lambda xx: self._kinetic(pi, qq, xx))(x)  # = H(qq) x
-        Ha = p(q, a)
-        Hdot_v = jax.jvp(lambda qq: p(qq, v), (q,), (qd,))[1]
-        dHv_qd = jax.jvp(lambda qq: p(qq, qd), (q,), (v,))[1]
-        grad_vHqd = jax.grad(lambda qq: v @ p(qq, qd))(q)
-        Cv = 0.5 * (Hdot_v + dHv_qd - grad_vHqd)
-        grav = jax.grad(lambda qq: self._potential(pi, qq))(q)
-        damp = pi[10 * nb + self.n:10 * nb + 2 * self.n] * qd
-        return Ha + Cv + damp + grav
+            feats.append(jnp.concatenate([-(g @ os[b])[None], -(Rs[b].T @ g), jnp.zeros(6, q.dtype)]))
+        feats.append(jnp.zeros(2 * self.n, q.dtype))
+        return jnp.concatenate(feats)
 
     def full_regressor(self, q, qd, v, a):
-        """(n, m_full) exact Jacobian of inverse_dynamics in pi (it is linear in pi)."""
-        z = jnp.zeros(self.m_full, dtype=q.dtype)
-        return jax.jacfwd(lambda pi: self.inverse_dynamics(pi, q, qd, v, a))(z)
+        """(n, m_full) Y with Y pi = H a + C(q, qd) v + D qd + g (Christoffel C), exact.
+
+        With P(q, x) = d k / d qd at qd = x, (m_full, n) (linear in x: pi . P(q, x) = H(q) x),
+        Y^T = P(q, a) + 1/2 [ dP(., v)/dq . qd + dP(., qd)/dq . v - d/dq (P(q, qd) v) ] + du/dq + D part.
+        Only n-dimensional Jacobians are taken, so the cost grows with n, not with m_full.
+        """
+        P = lambda qq, x: jax.jacfwd(lambda xx: self._features_T(qq, xx))(x)
+        Ha = P(q, a)
+        Hdot_v = jax.jvp(lambda qq: P(qq, v), (q,), (qd,))[1]
+        dHv_qd = jax.jvp(lambda qq: P(qq, qd), (q,), (v,))[1]
+        grad_vHqd = jax.jacfwd(lambda qq: P(qq, qd) @ v)(q)
+        G = jax.jacfwd(self._features_V)(q)
+        Yt = Ha + 0.5 * (Hdot_v + dHv_qd - grad_vHqd) + G
+        nb = len(self.parent)
+        damp = jnp.zeros((2 * self.n, self.n), q.dtype).at[self.n + jnp.arange(self.n), jnp.arange(self.n)].set(qd)
+        Yt = Yt.at[10 * nb:].add(damp)
+        return Yt.T
+
+    def split_regressor(self, q, qd):
+        """(Y1, Y2) of the acceleration-free filter (spec §6) straight from the features:
+        Y1^T = P(q, qd) (Y1 pi = H qd) and Y2^T = -dk/dq + du/dq + D part
+        (Y2 pi = -C^T qd + D qd + g = -dT/dq + dV/dq + D qd)."""
+        Y1t = jax.jacfwd(lambda xx: self._features_T(q, xx))(qd)
+        dT = jax.jacfwd(lambda qq: self._features_T(qq, qd))(q)
+        G = jax.jacfwd(self._features_V)(q)
+        nb = len(self.parent)
+        Y2t = (-dT + G).at[10 * nb + self.n + jnp.arange(self.n), jnp.arange(self.n)].add(qd)
+        idx = np.asarray(self.base_idx)
+        return Y1t.T[:, idx], Y2t.T[:, idx]
+
+    def inverse_dynamics(self, pi, q, qd, v, a):
+        """H(q) a + C(q, qd) v + D qd + g(q), (n,)."""
+        return self.full_regressor(q, qd, v, a) @ pi
 
     def regressor(self, q, qd, v, a):
         """(n, r) base regressor: regressor @ theta_base = H a + C v + D qd + g."""
-        return self.full_regressor(q, qd, v, a)[:, self.base_idx]
+        return self.full_regressor(q, qd, v, a)[:, np.asarray(self.base_idx)]
 
     def mass_matrix(self, theta_base, q):
         z = jnp.zeros_like(q)

@@ -49,7 +49,10 @@ def make_arm(cfg):
         arm = TL.TwoLinkArm(l1=a["l1"], l2=a["l2"])
         theta = TL.theta_from_physical(phys)
         return arm, theta, phys
-    raise NotImplementedError(f"arm.kind = {a['kind']!r}")
+    from .arm import load_arm
+
+    arm = load_arm(a["model"])
+    return arm, np.asarray(arm.theta_base), None
 
 
 def one_sig_fig(x):

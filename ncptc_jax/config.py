@@ -48,7 +48,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "unroll": ("int", 1, _rng(1, 64)),
     },
     "arm": {
-        "kind": ("str", "two_link", ("two_link",)),
+        "kind": ("str", "two_link", ("two_link", "mjcf")),
+        "model": ("str", "", None),
         "m1": ("float", 1.0, POS), "m2": ("float", 0.5, POS),
         "l1": ("float", 0.5, POS), "l2": ("float", 0.5, POS),
         "lc1": ("float", 0.25, POS), "lc2": ("float", 0.25, POS),
@@ -210,10 +211,27 @@ def _coerce(field, kind, v, c, n):
 
 
 def arm_dof(raw: dict) -> int:
+    """Degrees of freedom of the configured arm (reads the MJCF's nv; no regressor built)."""
     arm = raw.get("arm", {})
     if not isinstance(arm, dict):
         raise ConfigError("arm", "must be a table")
-    return 2
+    if arm.get("kind", "two_link") == "two_link":
+        return 2
+    if arm.get("kind") != "mjcf":
+        raise ConfigError("arm.kind", f"{arm.get('kind')!r} is not allowed; choose one of ['two_link', 'mjcf']")
+    model = arm.get("model", "")
+    if not isinstance(model, str) or not model:
+        raise ConfigError("arm.model", "required for kind = 'mjcf': a shipped model name ('vp6242', 'panda', "
+                          "'two_link') or a path to an MJCF file")
+    from .arm import _model_from
+
+    try:
+        m, _, _ = _model_from(model)
+    except FileNotFoundError as exc:
+        raise ConfigError("arm.model", str(exc)) from None
+    except ValueError as exc:
+        raise ConfigError("arm.model", f"MuJoCo could not load it: {exc}") from None
+    return int(m.nv)
 
 
 def validate(raw: dict) -> dict:

@@ -88,8 +88,11 @@ def split_regressor(arm, q, qd):
     so that Y(q, qd, qd, qdd) theta = d/dt[Y1 theta] + Y2 theta (spec §6).
 
     Derived from any regressor: Y1 = Y(q,0,0,qd) - Y(q,0,0,0); H_dot qd is the jvp of
-    Y1(., qd) along qd; Y2 = Y(q,qd,qd,0) - H_dot qd.
+    Y1(., qd) along qd; Y2 = Y(q,qd,qd,0) - H_dot qd. An arm may provide a cheaper
+    `split_regressor` of its own (the MJCF arms do).
     """
+    if hasattr(arm, "split_regressor"):
+        return arm.split_regressor(q, qd)
     z = jnp.zeros_like(qd)
 
     def y1(qq):

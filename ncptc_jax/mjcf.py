@@ -14,10 +14,13 @@ from . import plants as P
 from . import two_link as TL
 
 
-def mj_model_for(cfg, phys) -> mujoco.MjModel:
-    if cfg["arm"]["kind"] != "two_link":
-        raise NotImplementedError("MJX plants are built for the 2-link arm only in this version")
-    m = mujoco.MjModel.from_xml_string(TL.mjcf(phys))
+def mj_model_for(cfg, phys, arm=None) -> mujoco.MjModel:
+    """The MjModel of the configured arm, with the control period as timestep and RK4."""
+    if cfg["arm"]["kind"] == "two_link":
+        m = mujoco.MjModel.from_xml_string(TL.mjcf(phys))
+    else:
+        m = mujoco.MjModel.from_xml_string(arm.xml)
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
     m.opt.timestep = cfg["run"]["dt"]
     m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     return m
@@ -27,7 +30,7 @@ def mjx_plant(arm, cfg, phys, dtype):
     """(MJXPlant, mjx.Model) for the configured arm."""
     from mujoco import mjx
 
-    m = mj_model_for(cfg, phys)
+    m = mj_model_for(cfg, phys, arm)
     mx = mjx.put_model(m, impl="jax")
     d = mjx.make_data(mx)
     return P.MJXPlant(template=d, dtype=dtype), mx

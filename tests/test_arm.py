@@ -1,0 +1,83 @@
+"""MJCF arms: the derived regressor against MuJoCo's C engine, for every shipped model."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from ncptc_jax import arm as A
+from ncptc_jax import learning as L
+
+MODELS = ["two_link", "vp6242", "panda"]
+TOL = 1e-9
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_regressor_against_mujoco(name):
+    a = A.load_arm(name)
+    m = mujoco.MjModel.from_xml_string(a.xml)
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    Yf = jax.jit(a.full_regressor)
+    Yb = jax.jit(a.regressor)
+    split = jax.jit(a.split_regressor)
+    th = jnp.asarray(a.theta_base)
+    for _ in range(12):
+        q, qd, acc = (rng.uniform(-np.pi, np.pi, a.n) for _ in range(3))
+        d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
+        mujoco.mj_inverse(m, d)
+        args = (jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qd), jnp.asarray(acc))
+        np.testing.assert_allclose(Yf(*args) @ a.theta_full, d.qfrc_inverse, atol=TOL)
+        np.testing.assert_allclose(Yb(*args) @ th, d.qfrc_inverse, atol=TOL)
+        M = np.zeros((a.n, a.n))
+        mujoco.mj_fullM(m, d, M)
+        np.testing.assert_allclose(a.mass_matrix(th, jnp.asarray(q)), M, atol=TOL)
+        rne = np.zeros(a.n)
+        mujoco.mj_rne(m, d, 0, rne)  # C qd + g (no damping)
+        damping = np.asarray(m.dof_damping) * qd
+        np.testing.assert_allclose(np.asarray(a.bias(th, jnp.asarray(q), jnp.asarray(qd))) - damping, rne, atol=TOL)
+        # the split used by the filters, against the generic derivation
+        Y1, Y2 = split(jnp.asarray(q), jnp.asarray(qd))
+        np.testing.assert_allclose(Y1 @ th, M @ qd, atol=TOL)
+        np.testing.assert_allclose(Y2 @ th, np.asarray(a.bias(th, jnp.asarray(q), jnp.asarray(qd)))
+                                   - np.asarray(jax.jvp(lambda qq: a.mass_matrix(th, qq), (jnp.asarray(q),),
+                                                        (jnp.asarray(qd),))[1]) @ qd, atol=1e-8)
+
+
+def test_skew_symmetry_of_christoffel_form():
+    a = A.load_arm("vp6242")
+    th = jnp.asarray(a.theta_base)
+    rng = np.random.default_rng(1)
+    q, qd = jnp.asarray(rng.normal(size=6)), jnp.asarray(rng.normal(size=6))
+    z = jnp.zeros(6)
+    C = jax.jacfwd(lambda v: a.regressor(q, qd, v, z) @ th)(z)  # Y(q, qd, v, 0) theta = C v + D qd + g
+    Hdot = jax.jvp(lambda qq: a.mass_matrix(th, qq), (q,), (qd,))[1]
+    N = Hdot - 2 * C
+    np.testing.assert_allclose(N, -N.T, atol=1e-10)
+
+
+def test_base_parameters_reproduce_full_torques():
+    a = A.load_arm("panda")
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        args = [jnp.asarray(rng.normal(size=a.n)) for _ in range(4)]
+        np.testing.assert_allclose(a.regressor(*args) @ a.theta_base, a.full_regressor(*args) @ a.theta_full,
+                                   atol=1e-9)
+    assert a.m < a.m_full
+
+
+def test_generic_split_matches_arm_split():
+    a = A.load_arm("two_link")
+
+    class Generic:
+        n, m = a.n, a.m
+        regressor = staticmethod(a.regressor)
+
+    q, qd = jnp.array([0.3, -1.1]), jnp.array([0.7, 0.2])
+    for x, y in zip(L.split_regressor(Generic(), q, qd), a.split_regressor(q, qd)):
+        np.testing.assert_allclose(x, y, atol=1e-12)
+
+
+def test_unknown_model_is_a_clear_error():
+    with pytest.raises(FileNotFoundError, match="shipped models"):
+        A.load_arm("no_such_arm")
