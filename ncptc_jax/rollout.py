@@ -220,3 +220,27 @@ def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1):
     if batched:
         f = jax.vmap(f)
     return jax.jit(f)
+
+
+def batch_params(p: RolloutParams, n: int) -> RolloutParams:
+    """Broadcast every leaf of p to a leading batch axis of size n (then edit fields)."""
+    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), p)
+
+
+def shard_batch(p: RolloutParams, devices=None) -> RolloutParams:
+    """Place a batched RolloutParams with its leading axis split over `devices` (all local
+    devices by default): one mesh axis 'batch', jax.sharding.NamedSharding. The batched
+    rollout (make_rollout(scn, batched=True)) then runs data-parallel with no code change."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(devices or jax.local_devices())
+    B = jax.tree_util.tree_leaves(p)[0].shape[0]
+    if B % len(devices):
+        raise ValueError(f"batch size {B} must be a multiple of the device count {len(devices)}")
+    mesh = Mesh(devices, ("batch",))
+
+    def put(x):
+        spec = PartitionSpec("batch", *([None] * (x.ndim - 1)))
+        return jax.device_put(x, NamedSharding(mesh, spec))
+
+    return jax.tree_util.tree_map(put, p)

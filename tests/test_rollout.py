@@ -92,3 +92,23 @@ def test_closed_form_and_mjx_plants_agree():
     _, t2, _ = simulate(c2)
     np.testing.assert_allclose(t2.record.q, t1.record.q, atol=1e-12)
     np.testing.assert_allclose(t2.record.tau, t1.record.tau, atol=1e-9)
+
+
+def test_sharded_batch_matches_single_device():
+    """Batch rollouts split over 4 forced host devices equal the unsharded ones."""
+    assert len(jax.local_devices()) >= 4
+    cfg = short_config(horizon=0.1)
+    b = build.build(cfg)
+    p = RO.batch_params(b.params, 8)
+    p = p._replace(q0=p.q0 * jnp.linspace(0.9, 1.1, 8, dtype=p.q0.dtype)[:, None])
+    f = RO.make_rollout(b.scenario, batched=True)
+    ref = f(p)
+    ps = RO.shard_batch(p)
+    assert len(ps.q0.sharding.device_set) == len(jax.local_devices())
+    out = f(ps)
+    np.testing.assert_allclose(out.record.q, ref.record.q, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(out.metrics.violations, ref.metrics.violations)
+    import pytest
+
+    with pytest.raises(ValueError, match="multiple of the device count"):
+        RO.shard_batch(RO.batch_params(b.params, 6))

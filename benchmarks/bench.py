@@ -1,0 +1,204 @@
+"""`ncptc bench --out DIR [--quick]`: env-steps per second of the full NCLPTC loop
+(plant + controller + learning law) against batch size, for the closed-form 2-link plant
+and the MJX plants (2-link, 6-joint), with references measured in the same process:
+a NumPy implementation of the same loop (one env), bare mjx.step at the same batch, and
+MuJoCo's C mj_step. Writes DIR/bench.json (device named) atomically after every case.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ncptc_jax import build as B
+from ncptc_jax import config as C
+from ncptc_jax import rollout as RO
+from ncptc_jax.io import atomic_write_json
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cfg(name, steps, dt=0.001, **over):
+    cfg = C.load(ROOT / "configs" / f"{name}.toml")
+    cfg = copy.deepcopy(cfg)
+    cfg["run"]["horizon"] = steps * dt
+    cfg["run"]["record_every"] = steps  # metrics only: one sample kept
+    cfg["learning"]["T_e"] = min(cfg["learning"]["T_e"], steps * dt)
+    for k, v in over.items():
+        sec, key = k.split(".")
+        cfg[sec][key] = v
+    return cfg
+
+
+def _time(f, *a, reps=2):
+    t0 = time.perf_counter()
+    jax.block_until_ready(f(*a))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*a))
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def _memory_per_env(f, p, batch):
+    try:
+        ma = f.lower(p).compile().memory_analysis()
+        tot = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+        return tot / batch
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+
+
+def loop_case(name, plant, batches, steps, shard=False, unroll=1):
+    cfg = _cfg(name, steps, **{"plant.kind": plant})
+    b = B.build(cfg)
+    f = RO.make_rollout(b.scenario, batched=True, unroll=unroll)
+    rows = []
+    for bs in batches:
+        p = RO.batch_params(b.params, bs)
+        e0 = p.q0 - b.params.q0
+        p = p._replace(q0=b.params.q0[None] * jnp.linspace(0.999, 1.001, bs, dtype=b.dtype)[:, None] + e0)
+        if shard and len(jax.local_devices()) > 1 and bs % len(jax.local_devices()) == 0:
+            p = RO.shard_batch(p)
+        first, best = _time(f, p)
+        rows.append({"batch": bs, "steps": steps, "compile_plus_first_s": first, "run_s": best,
+                     "env_steps_per_s": bs * steps / best, "memory_per_env_bytes": _memory_per_env(f, p, bs)})
+        print(f"  {name}/{plant} batch {bs:6d}: {bs * steps / best:12.4g} env-steps/s (first call {first:.1f}s)",
+              flush=True)
+    return rows
+
+
+def bare_mjx(name, batches, steps):
+    from mujoco import mjx
+
+    from ncptc_jax.mjcf import mj_model_for
+
+    cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
+    b = B.build(cfg)
+    arm_phys = B.make_arm(cfg)
+    m = mj_model_for(cfg, arm_phys[2], arm_phys[0])
+    mx = mjx.put_model(m, impl="jax")
+    d0 = mjx.make_data(mx)
+
+    @jax.jit
+    def run(d):
+        def body(d, _):
+            return jax.vmap(lambda dd: mjx.step(mx, dd))(d), None
+        return jax.lax.scan(body, d, None, length=steps)[0].qpos
+
+    rows = []
+    for bs in batches:
+        d = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (bs,) + x.shape), d0)
+        first, best = _time(run, d)
+        rows.append({"batch": bs, "steps": steps, "env_steps_per_s": bs * steps / best, "run_s": best})
+        print(f"  bare mjx.step {name} batch {bs:6d}: {bs * steps / best:12.4g} env-steps/s", flush=True)
+    del b
+    return rows
+
+
+def c_mj_step(name, steps):
+    import mujoco
+
+    from ncptc_jax.mjcf import mj_model_for
+
+    cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
+    arm, _, phys = B.make_arm(cfg)
+    m = mj_model_for(cfg, phys, arm)
+    d = mujoco.MjData(m)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+    return steps / (time.perf_counter() - t0)
+
+
+def numpy_reference(steps):
+    from . import numpy_ref as NR
+
+    cfg = _cfg("case1_regulation", steps, **{"run.dtype": "float64"})
+    b = B.build(cfg)
+    g, ref = NR.gains_from_built(b)
+    t0 = time.perf_counter()
+    NR.run(g, b.theta, np.asarray(b.params.q0), np.asarray(b.params.qd0), ref, 0.001, steps)
+    return steps / (time.perf_counter() - t0)
+
+
+def step_latency(reps=2000):
+    """Single-environment latency of one control step (controller only, jitted, host call)."""
+    cfg = _cfg("case1_regulation", 10)
+    b = B.build(cfg)
+    ctrl, g, p = b.scenario.controller, b.params.gains, b.params
+    st = ctrl.init(g, 0.0, p.q0, p.qd0, p.ref)
+    f = jax.jit(lambda st, t, q, qd: ctrl.step(g, st, t, q, qd, p.ref)[:2])
+    t = jnp.asarray(0.1, b.dtype)
+    jax.block_until_ready(f(st, t, p.q0, p.qd0))
+    lat = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        out = f(st, t, p.q0, p.qd0)
+        jax.block_until_ready(out)
+        lat.append(time.perf_counter() - t0)
+    lat = np.asarray(lat)
+    return {"median_us": float(np.median(lat) * 1e6), "p99_us": float(np.percentile(lat, 99) * 1e6)}
+
+
+def main(args):
+    out = Path(args.out)
+    dev = jax.devices()[0]
+    gpu = dev.platform == "gpu"
+    quick = args.quick
+    res = {"device": f"{dev.platform}: {dev.device_kind}", "devices": len(jax.devices()), "jax": jax.__version__,
+           "host": platform.processor() or platform.machine(), "python": sys.version.split()[0], "quick": quick}
+    path = out / "bench.json"
+
+    def save():
+        atomic_write_json(path, res)
+
+    steps = 200 if quick else 1000
+    if gpu:
+        batches = [1, 256, 4096, 16384, 65536] if not quick else [1, 1024, 16384]
+    else:
+        batches = [1, 16, 256, 1024, 4096] if not quick else [1, 64, 1024]
+    print(f"device {res['device']}", flush=True)
+    res["numpy_reference_steps_per_s"] = numpy_reference(300 if quick else 1000)
+    print(f"  numpy reference: {res['numpy_reference_steps_per_s']:.4g} steps/s", flush=True)
+    save()
+    res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps)
+    b1024 = [r for r in res["closed_form_2link"] if r["batch"] == 1024]
+    if b1024:
+        res["speedup_vs_numpy_at_1024"] = b1024[0]["env_steps_per_s"] / res["numpy_reference_steps_per_s"]
+    save()
+    if len(jax.local_devices()) > 1:
+        res["closed_form_2link_sharded"] = loop_case("case1_regulation", "closed_form", batches, steps, shard=True)
+        save()
+    mjx_b = [1, 256, 4096] if gpu else ([1, 64] if quick else [1, 64, 512])
+    res["mjx_2link"] = loop_case("case1_regulation", "mjx", mjx_b, steps)
+    res["bare_mjx_2link"] = bare_mjx("case1_regulation", mjx_b, steps)
+    res["c_mj_step_2link_steps_per_s"] = c_mj_step("case1_regulation", 20000)
+    save()
+    if not quick or gpu:
+        b6 = [1, 256, 4096] if gpu else [1, 8]
+        s6 = 200 if gpu else 50
+        res["mjx_6joint"] = loop_case("vp6242_tracking", "mjx", b6, s6)
+        res["bare_mjx_6joint"] = bare_mjx("vp6242_tracking", b6, s6)
+        res["c_mj_step_6joint_steps_per_s"] = c_mj_step("vp6242_tracking", 20000)
+        save()
+    res["control_step_latency"] = step_latency(300 if quick else 2000)
+    save()
+    print(f"-> {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="out/bench")
+    ap.add_argument("--quick", action="store_true")
+    sys.exit(main(ap.parse_args()))
