@@ -350,8 +350,16 @@ def _check_relations(c: dict) -> None:
         raise ConfigError("faults.payload_time", "payload changes are supported on the closed-form plant only")
 
 
-def load(path) -> dict:
-    """Read and validate a TOML config file. Raises ConfigError (also for unreadable files)."""
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_raw(path, _depth=0) -> dict:
+    """Parse a TOML config; a top-level `base = "other.toml"` (relative to this file) is
+    read first and this file's tables are merged over it (fault configs use this)."""
     path = Path(path)
     try:
         with open(path, "rb") as fh:
@@ -360,6 +368,19 @@ def load(path) -> dict:
         raise ConfigError("<file>", f"{path}: no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<file>", f"{path}: not valid TOML ({exc})") from None
+    if "base" in raw:
+        b = raw.pop("base")
+        if not isinstance(b, str):
+            raise ConfigError("base", "must be a path (string) to another config")
+        if _depth > 4:
+            raise ConfigError("base", "too many nested base configs")
+        raw = _merge(read_raw(path.parent / b, _depth + 1), raw)
+    return raw
+
+
+def load(path) -> dict:
+    """Read and validate a TOML config file. Raises ConfigError (also for unreadable files)."""
+    raw = read_raw(path)
     cfg = validate(raw)
     cfg["_raw"] = raw
     cfg["_path"] = str(path)
