@@ -202,7 +202,7 @@ def _step_weights(s, c, quadratic):
     if quadratic:
         d = 1.0 + c * s**2
         return 1.0 / d, c * s / d
-    d = 1.0 + c * jnp.maximum(s, 0.0)
+    d = 1.0 + c * jnp.where(s >= 0.0, s, 0.0)  # S is PSD; round-off negatives are cut (slope 1 at 0)
     return 1.0 / d, c / d
 
 

@@ -80,3 +80,61 @@ def test_all_controllers_stable_identical_plant_and_reference(case):
     for r in refs[1:]:
         for a, c in zip(refs[0], r):
             np.testing.assert_array_equal(a, c)
+
+
+def _fd_qdd_r(fn, t, q, qd, h=1e-7):
+    return (fn(t + h, q + h * qd) - fn(t - h, q - h * qd)) / (2 * h)
+
+
+def test_ftsmppc_law_matches_equations():
+    from ncptc_jax.ppf import transform
+
+    cfg = short_config(**{"run.dtype": "float64"})
+    b, ctrl, g, st, p = _state("ftsmppc", cfg)
+    t = jnp.asarray(0.15)
+    q_d, _, _ = R.derivatives(p.ref, t)
+    q, qd = q_d + jnp.array([0.05, -0.01]), jnp.array([0.2, -0.1])
+    tau, _, _ = ctrl.step(g, st, t, q, qd, p.ref)
+
+    def qdr(tt, qq):
+        q_d, qd_d, _ = R.derivatives(p.ref, tt)
+        e = qq - q_d
+        tr = transform(g.ppf, st.d_lo, st.d_hi, tt, e)
+        return qd_d - tr.alpha * e - (g.K1 * B.sig(tr.zeta, g.r) + g.K2 * B.sig_smooth(tr.zeta, g.p, g.delta)) / tr.beta
+
+    vr = qdr(t, q)
+    sg = qd - vr
+    Y = b.arm.regressor(q, qd, vr, _fd_qdd_r(qdr, t, q, qd))
+    fb = g.K0 * sg + g.k * B.sig(sg, g.sigma) + g.k * jnp.clip(sg / g.delta, -1, 1)
+    np.testing.assert_allclose(tau, Y @ g.theta_nom - g.Lambda * fb, rtol=1e-6, atol=1e-6)
+
+
+def test_gclftc_and_composite_learning_updates_match_equations():
+    cfg = short_config(**{"run.dtype": "float64"})
+    for name in ("gclftc", "composite_learning"):
+        b, ctrl, g, st, p = _state(name, cfg)
+        # give the excitation state a known, informative pair
+        rng = np.random.default_rng(0)
+        A = rng.normal(size=(7, 7))
+        Theta = jnp.asarray(A @ A.T * 1e-2)
+        exc = st.exc._replace(Theta_bar=Theta, N_bar=Theta @ jnp.asarray(b.theta))
+        st = st._replace(exc=exc, theta_hat=jnp.asarray(b.theta) * 0.5)
+        t = jnp.asarray(0.5)  # after T_e: the frozen pair is kept
+        q, qd = p.q0 + 0.01, jnp.array([0.1, 0.2])
+        tau, st2, info = ctrl.step(g, st, t, q, qd, p.ref)
+        assert np.all(np.isfinite(np.asarray(tau)))
+        # the update moves theta_hat towards theta along the excited directions
+        e_before = np.linalg.norm(np.asarray(st.theta_hat) - b.theta)
+        e_after = np.linalg.norm(np.asarray(info.theta_hat) - b.theta)
+        assert e_after < 0.5 * e_before, name
+        # and equals the proximal step written out: linear (composite) or quadratic (GCLFTC) data term
+        G = g.learn.Gamma
+        q_d, qd_d, qdd_d = R.derivatives(p.ref, t)
+        if name == "composite_learning":
+            e, ed = q - q_d, qd - qd_d
+            s = ed + g.Lambda_e * e
+            Y = b.arm.regressor(q, qd, qd_d - g.Lambda_e * e, qdd_d - g.Lambda_e * ed)
+            bvec = st.theta_hat - ctrl.dt * G * (Y.T @ s)
+            Mx = np.eye(7) + ctrl.dt * float(g.kappa) * np.asarray(G[:, None] * Theta)
+            direct = np.linalg.solve(Mx, np.asarray(bvec + ctrl.dt * float(g.kappa) * G * (Theta @ jnp.asarray(b.theta))))
+            np.testing.assert_allclose(info.theta_hat, np.clip(direct, g.learn.lower, g.learn.upper), rtol=1e-5, atol=1e-8)

@@ -122,12 +122,47 @@ def test_spectral_step_jvp_finite_at_degenerate_and_matches_fd():
     v1, v2 = jnp.asarray(rng.normal(size=m)), jnp.asarray(rng.normal(size=m))
     A = rng.normal(size=(m, m))
     for S in [jnp.zeros((m, m)), jnp.eye(m) * 0.3, jnp.asarray(A @ A.T)]:
+        at_zero = not bool(jnp.any(S))
         dS = jnp.asarray(rng.normal(size=(m, m)))
-        dS = dS + dS.T
+        # at S = 0 only PSD directions keep S PSD (the linear step clips negative eigenvalues)
+        dS = dS @ dS.T if at_zero else dS + dS.T
         for quad in (True, False):
             f = lambda x: L.spectral_step(S + x * dS, 2.0 + x, v1 + x * v2, v2, quad)
             _, tan = jax.jvp(f, (0.0,), (1.0,))
             h = 1e-6
-            fd = (f(h) - f(-h)) / (2 * h)
+            fd = (f(h) - f(0.0)) / h if at_zero else (f(h) - f(-h)) / (2 * h)
             assert np.all(np.isfinite(tan))
-            np.testing.assert_allclose(tan, fd, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(tan, fd, rtol=1e-4 if at_zero else 1e-5, atol=1e-5 if at_zero else 1e-6)
+
+
+def test_update_gradients_finite_at_eps_zero_and_box_boundary():
+    m = 7
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(m, m))
+    Theta = jnp.asarray(A @ A.T)
+    theta = jnp.asarray(rng.uniform(0.1, 1, m))
+    g = _lg(m, eps_gain=1e3)._replace(lower=jnp.zeros(m))
+    Y, sigma = jnp.asarray(rng.normal(size=(2, m))), jnp.zeros(2)
+    for th0 in [theta, jnp.zeros(m)]:  # eps = 0 exactly; theta_hat on the box boundary
+        f = lambda th, G: jnp.sum(L.composite_update(g._replace(Gamma=G), th, Theta, Theta @ theta, Y, sigma, 1e-3)[0])
+        gr = jax.grad(f, argnums=(0, 1))(th0, g.Gamma)
+        assert all(np.all(np.isfinite(x)) for x in gr)
+    gr = jax.grad(lambda e: L.epsilon_gain(g, e))(jnp.zeros(m))
+    assert np.all(np.isfinite(gr))
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path):
+    from ncptc_jax.io import atomic_write_json
+
+    target = tmp_path / "metrics.json"
+
+    class Boom:
+        pass
+
+    try:
+        atomic_write_json(target, {"x": Boom()})
+    except TypeError:
+        pass
+    assert not target.exists() and not list(tmp_path.iterdir())
+    atomic_write_json(target, {"x": 1})
+    assert target.read_text().strip().startswith("{")
