@@ -68,6 +68,18 @@ def _implicit_data_step(Gamma, theta_b, Theta_bar, N_bar, c, quadratic: bool):
 
 
 # ----------------------------------------------------------------------------- learning core
+@dataclasses.dataclass(frozen=True)
+class _CompositeData:
+    """Shared structure of the learning baselines: the excitation ring and the initial state."""
+
+    @property
+    def block_steps(self):
+        return L.block_steps(self.t_d, self.blocks, self.dt)
+
+    def init(self, g, t0, q0, qd0, ref):
+        return _cl_init(self.arm, self.blocks, g.theta_hat0, q0, qd0)
+
+
 class CLState(NamedTuple):
     theta_hat: jax.Array
     filt: L.FilterState
@@ -199,7 +211,7 @@ class GCLFTCGains(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class GCLFTC:
+class GCLFTC(_CompositeData):
     arm: Any
     dt: float
     t_d: float = 1.2
@@ -207,13 +219,6 @@ class GCLFTC:
     freeze: str = "fixed"
     name: str = "gclftc"
     learns: bool = True
-
-    @property
-    def block_steps(self):
-        return max(1, int(round(self.t_d / (self.blocks * self.dt))))
-
-    def init(self, g, t0, q0, qd0, ref):
-        return _cl_init(self.arm, self.blocks, g.theta_hat0, q0, qd0)
 
     def step(self, g: GCLFTCGains, st: CLState, t, q, qd, ref):
         def qdr(tt, qq):
@@ -249,7 +254,7 @@ class SlotineLiGains(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class SlotineLi:
+class SlotineLi(_CompositeData):
     """Slotine-Li adaptive control; with composite=True, Pan & Yu's composite learning."""
 
     arm: Any
@@ -260,13 +265,6 @@ class SlotineLi:
     freeze: str = "fixed"
     name: str = "slotine_li"
     learns: bool = True
-
-    @property
-    def block_steps(self):
-        return max(1, int(round(self.t_d / (self.blocks * self.dt))))
-
-    def init(self, g, t0, q0, qd0, ref):
-        return _cl_init(self.arm, self.blocks, g.theta_hat0, q0, qd0)
 
     def step(self, g: SlotineLiGains, st: CLState, t, q, qd, ref):
         def qdr(tt, qq):

@@ -136,6 +136,11 @@ def filter_commit(f: FilterState, tau) -> FilterState:
     return f._replace(taup=tau, started=jnp.asarray(True))
 
 
+def block_steps(t_d: float, blocks: int, dt: float) -> int:
+    """Steps per block of the excitation ring (static): round(t_d / (blocks dt)), at least 1."""
+    return max(1, int(round(t_d / (blocks * dt))))
+
+
 def excitation_init(m, K, dtype):
     z = jnp.zeros((m, m), dtype)
     return ExcitationState(

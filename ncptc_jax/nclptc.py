@@ -72,7 +72,7 @@ class NCLPTC:
 
     @property
     def block_steps(self) -> int:
-        return max(1, int(round(self.t_d / (self.blocks * self.dt))))
+        return L.block_steps(self.t_d, self.blocks, self.dt)
 
     def init(self, g: NCLPTCGains, t0, q0, qd0, ref) -> NCLPTCState:
         q_d, _, _ = R.derivatives(ref, t0)
