@@ -155,6 +155,7 @@ def main(args):
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
     quick = args.quick
+    parts = set((getattr(args, "parts", None) or "numpy,closed,mjx2,mjx6,latency").split(","))
     res = {"device": f"{dev.platform}: {dev.device_kind}", "devices": len(jax.devices()), "jax": jax.__version__,
            "host": platform.processor() or platform.machine(), "python": sys.version.split()[0], "quick": quick}
     path = out / "bench.json"
@@ -168,31 +169,35 @@ def main(args):
     else:
         batches = [1, 16, 256, 1024, 4096] if not quick else [1, 64, 1024]
     print(f"device {res['device']}", flush=True)
-    res["numpy_reference_steps_per_s"] = numpy_reference(300 if quick else 1000)
-    print(f"  numpy reference: {res['numpy_reference_steps_per_s']:.4g} steps/s", flush=True)
-    save()
-    res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps)
-    b1024 = [r for r in res["closed_form_2link"] if r["batch"] == 1024]
-    if b1024:
-        res["speedup_vs_numpy_at_1024"] = b1024[0]["env_steps_per_s"] / res["numpy_reference_steps_per_s"]
-    save()
-    if len(jax.local_devices()) > 1:
+    if "numpy" in parts:
+        res["numpy_reference_steps_per_s"] = numpy_reference(300 if quick else 1000)
+        print(f"  numpy reference: {res['numpy_reference_steps_per_s']:.4g} steps/s", flush=True)
+        save()
+    if "closed" in parts:
+        res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps)
+        b1024 = [r for r in res["closed_form_2link"] if r["batch"] == 1024]
+        if b1024 and "numpy_reference_steps_per_s" in res:
+            res["speedup_vs_numpy_at_1024"] = b1024[0]["env_steps_per_s"] / res["numpy_reference_steps_per_s"]
+        save()
+    if "closed" in parts and len(jax.local_devices()) > 1:
         res["closed_form_2link_sharded"] = loop_case("case1_regulation", "closed_form", batches, steps, shard=True)
         save()
     mjx_b = [1, 256, 4096] if gpu else ([1, 64] if quick else [1, 64, 512])
-    res["mjx_2link"] = loop_case("case1_regulation", "mjx", mjx_b, steps)
-    res["bare_mjx_2link"] = bare_mjx("case1_regulation", mjx_b, steps)
-    res["c_mj_step_2link_steps_per_s"] = c_mj_step("case1_regulation", 20000)
-    save()
-    if not quick or gpu:
-        b6 = [1, 256, 4096] if gpu else [1, 8]
+    if "mjx2" in parts:
+        res["mjx_2link"] = loop_case("case1_regulation", "mjx", mjx_b, steps)
+        res["bare_mjx_2link"] = bare_mjx("case1_regulation", mjx_b, steps)
+        res["c_mj_step_2link_steps_per_s"] = c_mj_step("case1_regulation", 20000)
+        save()
+    if "mjx6" in parts and (not quick or gpu):
+        b6 = [256, 4096] if gpu else [1, 8]
         s6 = 200 if gpu else 50
         res["mjx_6joint"] = loop_case("vp6242_tracking", "mjx", b6, s6)
         res["bare_mjx_6joint"] = bare_mjx("vp6242_tracking", b6, s6)
         res["c_mj_step_6joint_steps_per_s"] = c_mj_step("vp6242_tracking", 20000)
         save()
-    res["control_step_latency"] = step_latency(300 if quick else 2000)
-    save()
+    if "latency" in parts:
+        res["control_step_latency"] = step_latency(300 if quick else 2000)
+        save()
     print(f"-> {path}")
     return 0
 
@@ -201,4 +206,5 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="out/bench")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--parts", default=None, help="comma list of numpy,closed,mjx2,mjx6,latency")
     sys.exit(main(ap.parse_args()))

@@ -47,8 +47,10 @@ def _quat_to_mat(q):
 
 def _axis_angle(axis, angle):
     """Rotation matrix about a unit axis (Rodrigues), jnp."""
-    K = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * (K @ K)
+    z = jnp.zeros((), angle.dtype)
+    K = jnp.stack([jnp.stack([z, -axis[2], axis[1]]), jnp.stack([axis[2], z, -axis[0]]),
+                   jnp.stack([-axis[1], axis[0], z])])
+    return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * (K @ K)
 
 
 def _unskew(S):
