@@ -200,9 +200,14 @@ def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1) -> Trajectory:
     def inner(c, _):
         return _step(scn, p, c)
 
+    def silent(c, _):
+        return _step(scn, p, c)[0], None
+
     def outer(c, _):
-        c, recs = jax.lax.scan(inner, c, None, length=scn.record_every, unroll=unroll)
-        return c, jax.tree_util.tree_map(lambda x: x[0], recs)
+        # the chunk's first step is recorded; the other record_every - 1 store nothing
+        c, rec = _step(scn, p, c)
+        c, _ = jax.lax.scan(silent, c, None, length=scn.record_every - 1, unroll=unroll)
+        return c, rec
 
     c0 = init_carry(scn, p)
     if scn.record_every == 1:
