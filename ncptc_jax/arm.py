@@ -246,7 +246,6 @@ def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
     """Build an MJCFArm from a shipped model name ('vp6242', 'panda', 'two_link'), a path
     or an XML string. Hinge and slide joints; at most one joint per body."""
     m, xml, name = _model_from(source)
-    nb = m.nbody - 1
     parent, jdof, jtype, jaxis, jpos, bpos, brot = [], [], [], [], [], [], []
     for b in range(1, m.nbody):
         parent.append(int(m.body_parentid[b]))

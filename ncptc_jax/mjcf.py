@@ -8,7 +8,6 @@ solver is not reverse-differentiable once a model has constraint rows), `impl='j
 from __future__ import annotations
 
 import mujoco
-import numpy as np
 
 from . import plants as P
 from . import two_link as TL

@@ -5,7 +5,6 @@ import dataclasses
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 
 from . import learning as L
 from . import references as R

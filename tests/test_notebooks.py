@@ -1,5 +1,4 @@
 """Every notebook runs top to bottom on the short settings (NCPTC_SHORT=1)."""
-import os
 import pathlib
 
 import nbformat

@@ -16,7 +16,6 @@ from tqdm import tqdm
 from ncptc_jax import build as B
 from ncptc_jax import config as C
 from ncptc_jax import references as R
-from ncptc_jax import rollout as RO
 from ncptc_jax.io import atomic_write_json, atomic_write_text
 
 from . import tuner as T
