@@ -36,12 +36,12 @@ def time_below(t, ratio, level=0.05):
     return float(t[last + 1]) if last + 1 < len(t) else None
 
 
-def compute(traj, theta, dt, Tf_bound, d_lo, d_hi, chi_inf, learns=True):
-    """metrics.json content. traj: a Trajectory of numpy arrays (single run)."""
+def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True):
+    """metrics.json content. traj: a Trajectory of numpy arrays (single run); horizon:
+    steps * dt [s] (the streaming integrals cover every step, whatever was recorded)."""
     r, m = traj.record, traj.metrics
     t = np.asarray(r.t)
     e = np.asarray(r.q) - np.asarray(r.q_d)
-    horizon = float(t[-1] + dt * (t[1] - t[0]) / dt) if len(t) > 1 else dt
     out = {
         "ppb_violations": int(m.violations),
         "ppb_first_violation": _finite_or_none(m.first_violation),

@@ -112,3 +112,16 @@ def test_sharded_batch_matches_single_device():
 
     with pytest.raises(ValueError, match="multiple of the device count"):
         RO.shard_batch(RO.batch_params(b.params, 6))
+
+
+def test_metrics_do_not_depend_on_recording():
+    """rmse and tau_tv use the true horizon, also when only one sample is recorded."""
+    from ncptc_jax.api import run_metrics
+
+    c1 = short_config(horizon=0.2)
+    c2 = short_config(horizon=0.2, **{"run.record_every": 200})
+    b1, t1, _ = simulate(c1)
+    b2, t2, _ = simulate(c2)
+    m1, m2 = run_metrics(c1, b1, t1), run_metrics(c2, b2, t2)
+    np.testing.assert_allclose(m2["rmse"], m1["rmse"], rtol=1e-6)
+    np.testing.assert_allclose(m2["tau_tv"], m1["tau_tv"], rtol=1e-6)
