@@ -58,8 +58,18 @@ def _memory_per_env(f, p, batch):
         return None
 
 
-def loop_case(name, plant, batches, steps, shard=False, unroll=1):
-    cfg = _cfg(name, steps, **{"plant.kind": plant})
+def _hlo_counts(f, p):
+    """Kernel-level size of the compiled rollout: fusions and library (custom) calls."""
+    try:
+        txt = f.lower(p).compile().as_text()
+    except Exception:  # noqa: BLE001
+        return {}
+    return {"fusions": txt.count(" fusion("), "custom_calls": txt.count("custom-call("),
+            "library_calls": sum(txt.count(k) for k in ("cusolver", "lapack", "cublas"))}
+
+
+def loop_case(name, plant, batches, steps, shard=False, unroll=1, **over):
+    cfg = _cfg(name, steps, **{"plant.kind": plant, **over})
     b = B.build(cfg)
     f = RO.make_rollout(b.scenario, batched=True, unroll=unroll)
     rows = []
@@ -150,13 +160,45 @@ def step_latency(reps=2000):
     return {"median_us": float(np.median(lat) * 1e6), "p99_us": float(np.percentile(lat, 99) * 1e6)}
 
 
+ABLATION = {  # what each learning-law piece costs in the scan body (closed-form 2-link)
+    "full (lapack eigh)": {},
+    "full (jacobi eigh)": {"learning.eigh": "jacobi"},
+    "no lambda_min monitor (lapack)": {"learning.monitor": False},
+    "explicit step, no monitor (no eigh at all)": {"learning.monitor": False, "learning.step": "explicit"},
+    "no learning (learn=false, no monitor)": {"learning.monitor": False, "learning.learn": False},
+}
+
+
+def ablation(batch, steps, unrolls=(1, 4)):
+    """Throughput of the closed-form 2-link loop with parts of the learning law switched off
+    or replaced, at one batch size: a measured breakdown of where a step's time goes."""
+    rows = []
+    for label, over in ABLATION.items():
+        for u in (unrolls if label == "full (lapack eigh)" else (1,)):
+            cfg = _cfg("case1_regulation", steps, **{"plant.kind": "closed_form", **over})
+            b = B.build(cfg)
+            f = RO.make_rollout(b.scenario, batched=True, unroll=u)
+            p = RO.batch_params(b.params, batch)
+            first, best = _time(f, p)
+            row = {"variant": label, "unroll": u, "batch": batch, "steps": steps, "compile_plus_first_s": first,
+                   "run_s": best, "env_steps_per_s": batch * steps / best, "us_per_step": 1e6 * best / steps,
+                   **_hlo_counts(f, p)}
+            rows.append(row)
+            print(f"  ablation {label:45s} unroll {u}: {row['env_steps_per_s']:10.4g} env-steps/s, "
+                  f"{row['us_per_step']:8.1f} us/step, {row.get('fusions')} fusions, "
+                  f"{row.get('custom_calls')} custom calls", flush=True)
+    return rows
+
+
 def main(args):
     out = Path(args.out)
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
     quick = args.quick
     parts = set((getattr(args, "parts", None) or "numpy,closed,mjx2,mjx6,latency").split(","))
+    over = {"learning.eigh": args.eigh} if getattr(args, "eigh", None) else {}
     res = {"device": f"{dev.platform}: {dev.device_kind}", "devices": len(jax.devices()), "jax": jax.__version__,
+           "eigh": getattr(args, "eigh", None) or "config default",
            "host": platform.processor() or platform.machine(), "python": sys.version.split()[0], "quick": quick}
     path = out / "bench.json"
 
@@ -165,7 +207,7 @@ def main(args):
 
     steps = 200 if quick else 1000
     if gpu:
-        batches = [1, 256, 4096, 16384, 65536] if not quick else [1, 1024, 16384]
+        batches = [1, 256, 4096, 16384, 65536, 262144, 1048576] if not quick else [1, 1024, 16384]
     else:
         batches = [1, 16, 256, 1024, 4096] if not quick else [1, 64, 1024]
     print(f"device {res['device']}", flush=True)
@@ -174,26 +216,30 @@ def main(args):
         print(f"  numpy reference: {res['numpy_reference_steps_per_s']:.4g} steps/s", flush=True)
         save()
     if "closed" in parts:
-        res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps)
+        res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps, **over)
         b1024 = [r for r in res["closed_form_2link"] if r["batch"] == 1024]
         if b1024 and "numpy_reference_steps_per_s" in res:
             res["speedup_vs_numpy_at_1024"] = b1024[0]["env_steps_per_s"] / res["numpy_reference_steps_per_s"]
         save()
     if "closed" in parts and len(jax.local_devices()) > 1:
-        res["closed_form_2link_sharded"] = loop_case("case1_regulation", "closed_form", batches, steps, shard=True)
+        res["closed_form_2link_sharded"] = loop_case("case1_regulation", "closed_form", batches, steps, shard=True,
+                                                     **over)
         save()
     mjx_b = [1, 256, 4096] if gpu else ([1, 64] if quick else [1, 64, 512])
     if "mjx2" in parts:
-        res["mjx_2link"] = loop_case("case1_regulation", "mjx", mjx_b, steps)
+        res["mjx_2link"] = loop_case("case1_regulation", "mjx", mjx_b, steps, **over)
         res["bare_mjx_2link"] = bare_mjx("case1_regulation", mjx_b, steps)
         res["c_mj_step_2link_steps_per_s"] = c_mj_step("case1_regulation", 20000)
         save()
     if "mjx6" in parts and (not quick or gpu):
         b6 = [256, 4096] if gpu else [1, 8]
         s6 = 200 if gpu else 50
-        res["mjx_6joint"] = loop_case("vp6242_tracking", "mjx", b6, s6)
+        res["mjx_6joint"] = loop_case("vp6242_tracking", "mjx", b6, s6, **over)
         res["bare_mjx_6joint"] = bare_mjx("vp6242_tracking", b6, s6)
         res["c_mj_step_6joint_steps_per_s"] = c_mj_step("vp6242_tracking", 20000)
+        save()
+    if "ablation" in parts:
+        res["ablation_closed_form_2link"] = ablation(65536 if gpu else 1024, 200 if gpu else 100)
         save()
     if "latency" in parts:
         res["control_step_latency"] = step_latency(300 if quick else 2000)
@@ -206,5 +252,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="out/bench")
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--parts", default=None, help="comma list of numpy,closed,mjx2,mjx6,latency")
+    ap.add_argument("--parts", default=None, help="comma list of numpy,closed,mjx2,mjx6,ablation,latency")
+    ap.add_argument("--eigh", default=None, choices=["lapack", "jacobi"], help="override learning.eigh")
     sys.exit(main(ap.parse_args()))

@@ -286,3 +286,71 @@ def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
     with jax.enable_x64(True):  # rank decisions in float64 whatever the run's dtype
         idx, M = base_parameters(proto.full_regressor, len(theta_full), n, np.random.default_rng(0), rtol=rtol)
     return dataclasses.replace(proto, base_idx=idx, base_map=M, theta_base=M @ theta_full)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ArmModel:
+    """An MJCF arm in identification terms (what `arm_from_mjcf` returns).
+
+    n: dofs;  m: all parameters (10 per body + armature and damping per dof);  r: base
+    (identifiable) parameters;  theta (m,): the true parameters read from the model;
+    theta_base (r,) = base_map (r, m) @ theta;  param_names (m,);  base_names (r,);
+    regressor(q, qd, v, a) -> (n, m) with regressor @ theta = H a + C(q, qd) v + D qd + g
+    (MuJoCo's conventions: with v = qd it is mj_inverse's qfrc_inverse);
+    base_regressor(q, qd, v, a) -> (n, r) with base_regressor @ theta_base the same torque;
+    mass_matrix(q) (n, n), bias(q, qd) (n,) at the true parameters;  controller_arm: the
+    object the controllers take (their `regressor` is the base regressor).
+    """
+
+    controller_arm: MJCFArm
+
+    @property
+    def n(self) -> int:
+        return self.controller_arm.n
+
+    @property
+    def m(self) -> int:
+        return self.controller_arm.m_full
+
+    @property
+    def r(self) -> int:
+        return self.controller_arm.m
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.controller_arm.theta_full
+
+    @property
+    def theta_base(self) -> np.ndarray:
+        return self.controller_arm.theta_base
+
+    @property
+    def base_map(self) -> np.ndarray:
+        return self.controller_arm.base_map
+
+    @property
+    def param_names(self) -> tuple:
+        return self.controller_arm.param_names_full
+
+    @property
+    def base_names(self) -> tuple:
+        return self.controller_arm.param_names
+
+    def regressor(self, q, qd, v, a):
+        return self.controller_arm.full_regressor(q, qd, v, a)
+
+    def base_regressor(self, q, qd, v, a):
+        return self.controller_arm.regressor(q, qd, v, a)
+
+    def mass_matrix(self, q):
+        return self.controller_arm.mass_matrix(jnp.asarray(self.theta_base, q.dtype), q)
+
+    def bias(self, q, qd):
+        return self.controller_arm.bias(jnp.asarray(self.theta_base, q.dtype), q, qd)
+
+
+def arm_from_mjcf(source, rtol: float = 1e-8) -> ArmModel:
+    """The arm of an MJCF model: a shipped name ('two_link', 'vp6242', 'panda'), a path or an
+    XML string. Hinge and slide joints, one per body; base parameters by column-pivoted QR
+    at relative tolerance `rtol` (see base_parameters)."""
+    return ArmModel(load_arm(source, rtol))

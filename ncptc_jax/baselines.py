@@ -58,13 +58,13 @@ def _jvp_ref(fn, t, q, qd):
     return jax.jvp(fn, (t, q), (jnp.ones_like(t), qd), has_aux=True)
 
 
-def _implicit_data_step(Gamma, theta_b, Theta_bar, N_bar, c, quadratic: bool):
+def _implicit_data_step(Gamma, theta_b, Theta_bar, N_bar, c, quadratic: bool, eigh: str = "lapack"):
     """Proximal step of the data term of a composite law (see learning.composite_update):
     quadratic=True for a Theta^T Gamma eps term, False for a linear eps term
     (z' = kappa (G^1/2 N - S z) in z = G^-1/2 theta)."""
     rg = jnp.sqrt(Gamma)
     S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
-    return rg * L.spectral_step(S, c, theta_b / rg, rg * N_bar, quadratic)
+    return rg * L.spectral_step(S, c, theta_b / rg, rg * N_bar, quadratic, eigh)
 
 
 # ----------------------------------------------------------------------------- learning core
@@ -217,6 +217,7 @@ class GCLFTC(_CompositeData):
     t_d: float = 1.2
     blocks: int = 12
     freeze: str = "fixed"
+    eigh: str = "lapack"
     name: str = "gclftc"
     learns: bool = True
 
@@ -234,7 +235,7 @@ class GCLFTC(_CompositeData):
         V = 0.5 * jnp.sum(eps**2 / g.learn.Gamma)
         c = self.dt * g.eps_gain * (g.k1 + g.k2 * V)
         b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
-        theta = L.project(g.learn, _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, c, True))
+        theta = L.project(g.learn, _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, c, True, self.eigh))
         Vs = 0.5 * s**2 / g.Gamma_s
         kap = jnp.minimum(g.k1 + g.k2 * Vs, g.kappa_cap / self.dt) + g.k0
         tau = jnp.clip(Y @ theta - kap * g.Lambda * s, -g.tau_max, g.tau_max)
@@ -263,6 +264,7 @@ class SlotineLi(_CompositeData):
     t_d: float = 1.2
     blocks: int = 12
     freeze: str = "fixed"
+    eigh: str = "lapack"
     name: str = "slotine_li"
     learns: bool = True
 
@@ -278,7 +280,8 @@ class SlotineLi(_CompositeData):
         b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
         if self.composite:
             filt, exc = _cl_data(self, g.learn, st, t, q, qd)
-            theta = _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, self.dt * g.kappa, False)
+            theta = _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, self.dt * g.kappa, False,
+                                            self.eigh)
         else:
             filt, exc = st.filt, st.exc
             theta = b

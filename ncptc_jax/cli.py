@@ -108,7 +108,9 @@ def main(argv=None):
     p = sub.add_parser("bench", help="throughput benchmarks")
     p.add_argument("--out", default="out/bench")
     p.add_argument("--quick", action="store_true")
-    p.add_argument("--parts", default=None, help="comma list of numpy,closed,mjx2,mjx6,latency (default all)")
+    p.add_argument("--parts", default=None,
+                   help="comma list of numpy,closed,mjx2,mjx6,ablation,latency (default all but ablation)")
+    p.add_argument("--eigh", default=None, choices=["lapack", "jacobi"], help="override learning.eigh of the configs")
     p.set_defaults(fn=cmd_bench)
     args = ap.parse_args(argv)
     from .config import ConfigError

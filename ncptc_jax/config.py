@@ -103,7 +103,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "eps_gain": ("float", 1.0, POS), "v_floor": ("float", 1e-12, POS),
         "theta_hat0": ("vec", [], None), "box": ("float", 10.0, POS),
         "lower": ("str", "zero", ("zero", "symmetric")), "learn": ("bool", True, None),
-        "monitor": ("bool", True, None),
+        "monitor": ("bool", True, None), "eigh": ("str", "lapack", ("lapack", "jacobi")),
     },
     "ftsmc": {
         "p": ("float", 0.7, UNIT_OPEN), "r": ("float", 2.3, _rng(1.0, INF, True)), "k": ("float", 3.0, POS),

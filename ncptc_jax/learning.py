@@ -20,6 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import linalg as LA
 from .control import predefined_time_gain
 
 
@@ -149,17 +150,26 @@ def excitation_init(m, K, dtype):
         jnp.asarray(jnp.inf, dtype))
 
 
-def lambda_min_normalised(Theta, theta_scale):
-    """lambda_min(D Theta D), D = diag(theta_scale); no gradient flows through it."""
+def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi"):
+    """lambda_min(D Theta D), D = diag(theta_scale); no gradient flows through it.
+    eigh: 'jacobi' (default, fused, see linalg.eigvalsh_min) | 'lapack'."""
     Tn = theta_scale[:, None] * Theta * theta_scale[None, :]
     Tn = 0.5 * (Tn + Tn.T)
-    return jax.lax.stop_gradient(jnp.linalg.eigvalsh(jax.lax.stop_gradient(Tn))[0])
+    return jax.lax.stop_gradient(LA.eigvalsh_min(Tn, eigh))
 
 
 def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, block_steps: int,
-                    freeze: str, monitor: bool = True) -> ExcitationState:
+                    freeze: str, monitor: bool = True, eigh: str = "jacobi") -> ExcitationState:
     """Accumulate the window, then freeze per eq. (25) ('fixed': Theta_bar = Theta(t) for
-    t < T_e) or by data ('best': keep the window with the largest lambda_min so far)."""
+    t < T_e) or by data ('best': keep the window with the largest lambda_min so far).
+
+    The excitation level lambda_min is evaluated once per block (at the step that completes
+    a block, `wrap`), not every step: `wrap` depends only on the step counter, which is not
+    batched, so under vmap this stays a real `lax.cond` and the eigensolve runs on one step
+    in block_steps (measured: it was 58 % of a GPU step at batch 65536). Theta_bar and
+    N_bar are exact every step; only the reported lambda_min / ie_time (and, for
+    freeze='best', the moments a window can be taken) have block resolution t_d / K.
+    """
     K = ex.blocks_T.shape[0]
     dT = dt * (Wf.T @ Wf)
     dN = dt * (Wf.T @ tauf)
@@ -173,19 +183,24 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     count = jnp.where(wrap, 0, count)
     Theta = jnp.sum(bT, axis=0)
     N = jnp.sum(bN, axis=0)
-    if monitor or freeze == "best":
-        lam_win = lambda_min_normalised(Theta, g.theta_scale)
-    else:
-        lam_win = ex.lam_win
+    lam = lambda M: lambda_min_normalised(M, g.theta_scale, eigh)
     if freeze == "fixed":
         take = t < g.T_e
+        Theta_bar = jnp.where(take, Theta, ex.Theta_bar)
+        N_bar = jnp.where(take, N, ex.N_bar)
+        if monitor:
+            lam_win, lam_bar = jax.lax.cond(wrap, lambda: (lam(Theta), lam(Theta_bar)),
+                                            lambda: (ex.lam_win, ex.lam_bar))
+        else:
+            lam_win, lam_bar = ex.lam_win, ex.lam_bar
     elif freeze == "best":
-        take = lam_win > ex.lam_bar
+        lam_win = jax.lax.cond(wrap, lambda: lam(Theta), lambda: ex.lam_win)
+        take = wrap & (lam_win > ex.lam_bar)
+        Theta_bar = jnp.where(take, Theta, ex.Theta_bar)
+        N_bar = jnp.where(take, N, ex.N_bar)
+        lam_bar = jnp.where(take, lam_win, ex.lam_bar)
     else:
         raise ValueError(f"freeze must be 'fixed' or 'best', got {freeze!r}")
-    Theta_bar = jnp.where(take, Theta, ex.Theta_bar)
-    N_bar = jnp.where(take, N, ex.N_bar)
-    lam_bar = jnp.where(take, lam_win, ex.lam_bar)
     ie_time = jnp.where((lam_bar >= g.sigma) & jnp.isinf(ex.ie_time), t, ex.ie_time)
     return ExcitationState(bT, bN, idx, count, Theta_bar, N_bar, lam_bar, lam_win, ie_time)
 
@@ -211,13 +226,13 @@ def _step_weights(s, c, quadratic):
     return 1.0 / d, c / d
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
-def spectral_step(S, c, v1, v2, quadratic=True):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
+def spectral_step(S, c, v1, v2, quadratic=True, eigh="lapack"):
     """y = f1(S) v1 + f2(S) v2 for the symmetric PSD matrix S (m, m), f1, f2 of
     _step_weights, via eigh. Its JVP uses the Daleckii-Krein divided differences, so
     derivatives stay finite when eigenvalues coincide (S = 0 at t = 0) where eigh's own
-    JVP divides by zero."""
-    s, U = jnp.linalg.eigh(S)
+    JVP divides by zero. eigh: 'lapack' | 'jacobi' (linalg.eigh; static)."""
+    s, U = LA.eigh(S, eigh)
     f1, f2 = _step_weights(s, c, quadratic)
     return U @ (f1 * (U.T @ v1) + f2 * (U.T @ v2))
 
@@ -231,10 +246,10 @@ def _divided(f, fp, s):
 
 
 @spectral_step.defjvp
-def _spectral_step_jvp(quadratic, primals, tangents):
+def _spectral_step_jvp(quadratic, eigh, primals, tangents):
     S, c, v1, v2 = primals
     dS, dc, dv1, dv2 = tangents
-    s, U = jnp.linalg.eigh(S)
+    s, U = LA.eigh(S, eigh)
     f1, f2 = _step_weights(s, c, quadratic)
     a1, a2 = U.T @ v1, U.T @ v2
     y = U @ (f1 * a1 + f2 * a2)
@@ -251,7 +266,8 @@ def _spectral_step_jvp(quadratic, primals, tangents):
     return y, U @ dy_u
 
 
-def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt, step: str = "implicit"):
+def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt, step: str = "implicit",
+                     eigh: str = "lapack"):
     """One step of the composite learning law (27), corrected sign (spec §7):
 
     theta_hat' = Gamma [ c_eps kappa_eps Theta_bar^T Gamma eps - Y^T sigma ],  eps = N_bar - Theta_bar theta_hat,
@@ -282,7 +298,7 @@ def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt
         S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
         # in z = G^-1/2 theta: z+ = w (z - dt t) + c s w n, with w = 1/(1 + c s^2) per
         # eigen-direction of S, n = G^1/2 N_bar, t = G^1/2 Y^T sigma; no large terms cancel
-        z_new = spectral_step(S, dt * kap, theta_hat / rg - dt * rg * track, rg * N_bar, True)
+        z_new = spectral_step(S, dt * kap, theta_hat / rg - dt * rg * track, rg * N_bar, True, eigh)
         new = rg * z_new
     else:
         raise ValueError(f"learning step must be 'implicit' or 'explicit', got {step!r}")

@@ -54,7 +54,9 @@ class NCLPTC:
     arm: the arm protocol (regressor);  dt: control period [s];  t_d: window [s];
     blocks: K of the excitation ring;  switch: 'sat' | 'tanh';  learning_step:
     'implicit' | 'explicit';  freeze: 'fixed' | 'best';  learn: False freezes theta_hat
-    (pure predefined-time control with a fixed model);  monitor: compute lambda_min each step.
+    (pure predefined-time control with a fixed model);  monitor: compute lambda_min each step;
+    eigh: 'lapack' | 'jacobi', the eigensolver of the learning step (linalg; the monitor's
+    lambda_min always uses the fused Jacobi sweep).
     """
 
     arm: Any
@@ -66,6 +68,7 @@ class NCLPTC:
     freeze: str = "fixed"
     learn: bool = True
     monitor: bool = True
+    eigh: str = "lapack"
     name: str = "nclptc"
     learns: bool = True
 
@@ -94,7 +97,7 @@ class NCLPTC:
                                     self.freeze, self.monitor)
             if self.learn:
                 theta_hat, _ = L.composite_update(g.learn, st.theta_hat, exc.Theta_bar, exc.N_bar, Y,
-                                                  sl.sigma, dt, self.learning_step)
+                                                  sl.sigma, dt, self.learning_step, self.eigh)
             else:
                 theta_hat = st.theta_hat
         with jax.named_scope("nclptc_torque"):

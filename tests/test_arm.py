@@ -81,3 +81,38 @@ def test_generic_split_matches_arm_split():
 def test_unknown_model_is_a_clear_error():
     with pytest.raises(FileNotFoundError, match="shipped models"):
         A.load_arm("no_such_arm")
+
+
+SLIDER_XML = """<mujoco><option gravity="0 0 -9.81"/><worldbody>
+<body name="cart"><joint name="s" type="slide" axis="1 0 0" damping="0.3" armature="0.05"/>
+<inertial pos="0.1 0 0" mass="2" diaginertia="0.01 0.02 0.03"/>
+<body name="pole" pos="0 0 0.1"><joint name="h" type="hinge" axis="0 1 0" damping="0.1"/>
+<inertial pos="0 0 0.3" quat="0.9 0.1 0.2 0.3" mass="0.5" diaginertia="0.004 0.005 0.002"/>
+</body></body></worldbody></mujoco>"""
+
+
+@pytest.mark.parametrize("source", ["vp6242", SLIDER_XML])
+def test_public_arm_from_mjcf_against_mj_inverse(source):
+    import ncptc_jax
+
+    arm = ncptc_jax.arm_from_mjcf(source)
+    assert arm.theta.shape == (arm.m,) and arm.theta_base.shape == (arm.r,) and arm.r < arm.m
+    assert len(arm.param_names) == arm.m and arm.m == 10 * arm.n + 2 * arm.n
+    m = mujoco.MjModel.from_xml_string(arm.controller_arm.xml)
+    d = mujoco.MjData(m)
+    # the model's own numbers: masses and damping read back, not recomputed
+    np.testing.assert_allclose(arm.theta[[10 * b for b in range(arm.n)]], m.body_mass[1:])
+    np.testing.assert_allclose(arm.theta[-arm.n:], m.dof_damping)
+    rng = np.random.default_rng(5)
+    Y, Yb = jax.jit(arm.regressor), jax.jit(arm.base_regressor)
+    for _ in range(6):
+        q, qd, acc = (rng.uniform(-2, 2, arm.n) for _ in range(3))
+        d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
+        mujoco.mj_inverse(m, d)
+        args = tuple(jnp.asarray(x) for x in (q, qd, qd, acc))
+        assert Y(*args).shape == (arm.n, arm.m) and Yb(*args).shape == (arm.n, arm.r)
+        np.testing.assert_allclose(Y(*args) @ arm.theta, d.qfrc_inverse, atol=TOL)
+        np.testing.assert_allclose(Yb(*args) @ arm.theta_base, d.qfrc_inverse, atol=TOL)
+        M = np.zeros((arm.n, arm.n))
+        mujoco.mj_fullM(m, d, M)
+        np.testing.assert_allclose(arm.mass_matrix(jnp.asarray(q)), M, atol=TOL)

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from ncptc_jax import learning as L
 from ncptc_jax import two_link as TL
@@ -105,6 +106,36 @@ def test_excitation_ring_matches_full_window():
         steps_in = (k + 1) if k + 1 <= K * B - 1 else (K - 1) * B + ((k + 1) % B)
         expect = sum(np.asarray(w.T @ w) for w in Ws[k + 1 - steps_in:k + 1])
         np.testing.assert_allclose(Theta, expect, rtol=1e-12, atol=1e-12)
+
+
+def test_lambda_min_is_taken_once_per_block_and_exact_there():
+    """The monitor runs at the step completing a block (lax.cond on the unbatched counter):
+    constant inside a block, lambda_min(D Theta D) of the window at block ends; for
+    freeze='fixed' Theta_bar follows Theta every step until T_e regardless; under vmap the
+    same values come out per environment."""
+    m, K, B = 3, 4, 5
+    g = _lg(m)._replace(theta_scale=jnp.asarray([1.0, 2.0, 0.5]), T_e=jnp.asarray(12.0))
+    rng = np.random.default_rng(4)
+    Ws = jnp.asarray(rng.normal(size=(2, 30, 2, m)))
+    step = jax.jit(lambda ex, W, t: L.excitation_step(g, ex, W, jnp.zeros(2), t, 1.0, B, "fixed"))
+    ex = L.excitation_init(m, K, jnp.float64)
+    exs = jax.vmap(lambda _: L.excitation_init(m, K, jnp.float64))(jnp.arange(2))
+    vstep = jax.jit(jax.vmap(step, in_axes=(0, 0, None)))
+    D = np.diag([1.0, 2.0, 0.5])
+    prev = float(ex.lam_win)
+    for k in range(30):
+        t = jnp.asarray(float(k))
+        ex = step(ex, Ws[0, k], t)
+        exs = vstep(exs, Ws[:, k], t)
+        Theta = np.asarray(jnp.sum(ex.blocks_T, 0))
+        if (k + 1) % B == 0:
+            assert float(ex.lam_win) == pytest.approx(np.linalg.eigvalsh(D @ Theta @ D)[0], rel=1e-9, abs=1e-12)
+        else:
+            assert float(ex.lam_win) == prev
+        prev = float(ex.lam_win)
+        if k < 12:
+            np.testing.assert_allclose(ex.Theta_bar, Theta, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(exs.lam_win[0], ex.lam_win, rtol=1e-12, atol=1e-15)
 
 
 def test_paper_case_converges():
