@@ -104,6 +104,8 @@ def main(argv=None):
     p.add_argument("--out", default="out/tune")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--iters", type=int, default=None)
+    p.add_argument("--controller", default=None,
+                   help="tune this controller instead of controller.name (nclptc or any baseline)")
     p.set_defaults(fn=cmd_tune)
     p = sub.add_parser("bench", help="throughput benchmarks")
     p.add_argument("--out", default="out/bench")

@@ -57,7 +57,7 @@ def setup(cfg):
     cfg["run"]["horizon"] = tc["horizon"]
     cfg["run"]["record_every"] = int(round(tc["horizon"] / cfg["run"]["dt"]))
     cfg["learning"]["T_e"] = min(cfg["learning"]["T_e"], tc["horizon"])
-    b = B.build(cfg, "nclptc")
+    b = B.build(cfg, cfg["controller"]["name"])
     q_d0 = R.derivatives(b.params.ref, jnp.asarray(0.0, b.params.q0.dtype))[0]
     key = jax.random.PRNGKey(tc["seed"])
     ktr, kho = jax.random.split(key)
@@ -66,9 +66,20 @@ def setup(cfg):
     return cfg, b, spec, train, held
 
 
-def tuned_config(raw, u, spec):
-    c = {k: float(v) for k, v in T.constrained(u, spec).items()}
+def tuned_config(raw, u, spec, name="nclptc"):
+    c = {k: float(v) for k, v in T.constrained(u, spec, name).items()}
     raw = copy.deepcopy(raw)
+    raw.setdefault("controller", {})["name"] = name
+    if name != "nclptc":
+        sec = raw.setdefault(name, {})
+        defaults = C.SCHEMA[name]
+        for k, mult in c.items():
+            if k == "Gamma" and "Gamma" not in defaults:
+                continue
+            v = sec.get(k, defaults[k][1])
+            sec[k] = [float(x) * mult for x in v] if isinstance(v, (list, tuple)) else float(v) * mult
+        raw.pop("tuning", None)
+        return raw
     n = len(raw["ppf"]["chi0"])
     raw["nclptc"].update(k=[c["k"]] * n, mu=[c["mu"]] * n, lam=[c["lam"]] * n, omega=[c["omega"]] * n, Tc=c["Tc"])
     raw["nclptc"].pop("omega_factor", None)
@@ -79,16 +90,17 @@ def tuned_config(raw, u, spec):
 
 def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     cfg, b, spec, train, held = setup(cfg)
+    name = cfg["controller"]["name"]
     tc = cfg["tuning"]
     iters = iters or tc["iters"]  # stop after this many iterations (the schedule spans tuning.iters)
     scn = b.scenario
-    cost_tr = jax.jit(T.make_cost(scn, train, spec))
-    cost_ho = jax.jit(T.make_cost(scn, held, spec))
-    vg = jax.jit(T.value_and_grad(T.make_cost(scn, train, spec), tc["grad_mode"]))
+    cost_tr = jax.jit(T.make_cost(scn, train, spec, name))
+    cost_ho = jax.jit(T.make_cost(scn, held, spec, name))
+    vg = jax.jit(T.value_and_grad(T.make_cost(scn, train, spec, name), tc["grad_mode"]))
     sched = optax.cosine_decay_schedule(tc["lr"], max(tc["iters"], 1), alpha=0.1)
     # a step whose cost or gradient is not finite (a diverged rollout) is skipped
     opt = optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(tc["clip"]), optax.adam(sched)), 10**9)
-    u0 = {k: jnp.asarray(v, b.dtype) for k, v in T.init_u(b.params.gains, spec).items()}
+    u0 = {k: jnp.asarray(v, b.dtype) for k, v in T.init_u(b.params.gains, spec, name).items()}
     ckpt = out / "checkpoint.json"
     if resume and ckpt.exists():
         st = json.loads(ckpt.read_text())
@@ -105,8 +117,9 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     bar = tqdm(range(start, iters), desc="tune", disable=not progress, initial=start, total=iters)
     for it in bar:
         v, met, g = vg(u)
-        om, io = T.margins(u, spec)
-        history.append({"iter": it, "cost": float(v) if np.isfinite(float(v)) else None, **{k: float(x) for k, x in T.constrained(u, spec).items()},
+        om, io = T.margins(u, spec, name)
+        history.append({"iter": it, "cost": float(v) if np.isfinite(float(v)) else None,
+                        **{k: float(x) for k, x in T.constrained(u, spec, name).items()},
                         "omega_margin": om, "iota_margin": io})
         upd, opt_state = opt.update(g, opt_state, u)
         u = optax.apply_updates(u, upd)
@@ -143,17 +156,21 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         "device": str(jax.devices()[0].device_kind),
         "blackbox": {"method": "random_search", "rollouts_used": n_eval * tc["batch"], "heldout_cost": fin(bb_ho),
                      "train_cost": fin(best_c)},
-        "final_gains": {k: float(x) for k, x in T.constrained(u, spec).items()},
+        "controller": name,
+        "final_gains": {k: float(x) for k, x in T.constrained(u, spec, name).items()},
     }
-    atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u, spec)))
+    atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u, spec, name)))
     atomic_write_json(out / "tuning.json", result)
     return result
 
 
 def main(args):
     cfg = C.load(args.config)
-    if cfg["controller"]["name"] != "nclptc":
-        raise C.ConfigError("controller.name", "the tuner tunes 'nclptc' in this version")
+    if getattr(args, "controller", None):
+        allowed = C.SCHEMA["controller"]["name"][2]
+        if args.controller not in allowed:
+            raise C.ConfigError("--controller", f"must be one of {list(allowed)}, got {args.controller!r}")
+        cfg["controller"]["name"] = args.controller
     res = run_tuning(cfg, Path(args.out), resume=args.resume, iters=args.iters)
     print(f"train {res['train_initial_cost']} -> {res['train_final_cost']}; held-out "
           f"{res['heldout_initial_cost']} -> {res['heldout_final_cost']} "

@@ -1,7 +1,8 @@
-"""Gradient-based gain tuning of NCLPTC through batched rollouts (spec §10).
+"""Gradient-based gain tuning through batched rollouts (spec §10), for NCLPTC and for
+every baseline.
 
 Decision variables u (unconstrained, a pytree of scalars) map to gains that satisfy the
-predefined-time constraints *by construction* at every iterate:
+constraints *by construction* at every iterate. NCLPTC (the predefined-time constraints):
 
     k     = k_min + softplus(u_k)
     mu    = mu_min + softplus(u_mu)
@@ -9,6 +10,11 @@ predefined-time constraints *by construction* at every iterate:
     omega = bound(k, lam, mu) + softplus(u_w)                   ->  omega >= 1/(k(iota-1)) + e^{lam/2e}/k
     Tc    = Tc_floor + softplus(u_tc)                           ->  Tc >= user floor
     Gamma = Gamma_0 exp(u_g)  (a multiplier of the configured per-parameter Gamma)
+
+Baselines (`BASELINE_GAINS`): each positive gain g of the table is g_0 exp(u_g), a
+multiplier of the configured value (all joints together), so positivity holds exactly and
+u = 0 is the configured controller; exponents, boundary layers and shape parameters (p, r,
+delta, sigma) are not tuned.
 
 The cost is the batch mean of weighted streaming metrics of each rollout (ISE, effort,
 total variation of tau, a barrier on the performance-bound margin); torques are limited
@@ -46,8 +52,29 @@ def softplus_inv(y):
     return np.where(y > 30, y, np.log(np.expm1(np.maximum(y, 1e-12))))
 
 
-def init_u(gains, spec: TuneSpec):
-    """Unconstrained variables reproducing the given gains (joint-averaged scalars)."""
+# controller -> its tuned positive gains: (name in u, field of the gains NamedTuple, or
+# "learn.Gamma" for the adaptation gain); names are also the config keys of its table
+BASELINE_GAINS = {
+    "ftsmc": ("k", "Ka", "Kb", "Kc"),
+    "ftsmppc": ("k", "K0", "K1", "K2"),
+    "gclftc": ("Ka", "Kb", "k1", "k2"),
+    "slotine_li": ("Lambda_e", "KD", "Gamma"),
+    "composite_learning": ("Lambda_e", "KD", "Gamma"),
+}
+
+
+def tunable(name: str) -> tuple:
+    """The names of u for controller `name`."""
+    if name == "nclptc":
+        return ("k", "mu", "lam", "omega", "Tc", "Gamma")
+    return BASELINE_GAINS[name]
+
+
+def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
+    """Unconstrained variables reproducing the given gains (joint-averaged scalars for
+    NCLPTC; zeros, i.e. multipliers of 1, for a baseline)."""
+    if name != "nclptc":
+        return {k: 0.0 for k in BASELINE_GAINS[name]}
     smc = gains.smc
     k = float(np.mean(smc.k))
     mu = float(np.mean(smc.mu))
@@ -65,8 +92,11 @@ def init_u(gains, spec: TuneSpec):
     }
 
 
-def constrained(u, spec: TuneSpec):
-    """Scalars (k, mu, lam, omega, Tc, Gamma multiplier) from u; constraints hold exactly."""
+def constrained(u, spec: TuneSpec, name: str = "nclptc"):
+    """Scalars from u, constraints exact: NCLPTC's (k, mu, lam, omega, Tc, Gamma multiplier),
+    or a baseline's multipliers exp(u_g) > 0."""
+    if name != "nclptc":
+        return {k: jnp.exp(u[k]) for k in BASELINE_GAINS[name]}
     sp = jax.nn.softplus
     k = spec.k_min + sp(u["k"])
     mu = spec.mu_min + sp(u["mu"])
@@ -76,8 +106,18 @@ def constrained(u, spec: TuneSpec):
     return dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=jnp.exp(u["Gamma"]))
 
 
-def apply(gains, u, spec: TuneSpec):
-    c = constrained(u, spec)
+def apply(gains, u, spec: TuneSpec, name: str = "nclptc"):
+    """The controller's gains with u applied (traced: no recompilation per iterate)."""
+    c = constrained(u, spec, name)
+    if name != "nclptc":
+        for k, mult in c.items():
+            if k == "Gamma":
+                gains = gains._replace(learn=gains.learn._replace(
+                    Gamma=gains.learn.Gamma * mult.astype(gains.learn.Gamma.dtype)))
+            else:
+                old = getattr(gains, k)
+                gains = gains._replace(**{k: old * mult.astype(old.dtype)})
+        return gains
     dt = gains.smc.k.dtype
     full = lambda v: jnp.full(gains.smc.k.shape, v, dtype=dt)
     smc = gains.smc._replace(k=full(c["k"]), mu=full(c["mu"]), lam=full(c["lam"]), omega=full(c["omega"]))
@@ -85,8 +125,11 @@ def apply(gains, u, spec: TuneSpec):
     return gains._replace(smc=smc, Tc=c["Tc"].astype(dt), learn=learn)
 
 
-def margins(u, spec: TuneSpec):
-    """(omega_margin, iota_margin) as the tuning.json reports them."""
+def margins(u, spec: TuneSpec, name: str = "nclptc"):
+    """(omega_margin, iota_margin) as the tuning.json reports them (None for a baseline,
+    which has no predefined-time bound)."""
+    if name != "nclptc":
+        return None, None
     c = constrained(u, spec)
     iota = c["lam"] / (1 + c["mu"])
     om = c["omega"] - (1.0 / (c["k"] * (iota - 1.0)) + jnp.exp(c["lam"] / (2 * math.e)) / c["k"])
@@ -100,12 +143,12 @@ def rollout_cost(metrics: RO.Metrics, spec: TuneSpec):
             + spec.w_tv * jnp.sum(metrics.tau_tv) + spec.w_barrier * barrier)
 
 
-def make_cost(scn, batch_params, spec: TuneSpec):
+def make_cost(scn, batch_params, spec: TuneSpec, name: str = "nclptc"):
     """cost(u) = mean over the batch (vmapped rollouts) of rollout_cost."""
     roll = jax.vmap(lambda p: RO.rollout(scn, p).metrics)
 
     def cost(u):
-        p = batch_params._replace(gains=jax.vmap(lambda g: apply(g, u, spec))(batch_params.gains))
+        p = batch_params._replace(gains=jax.vmap(lambda g: apply(g, u, spec, name))(batch_params.gains))
         met = roll(p)
         return jnp.mean(jax.vmap(lambda m: rollout_cost(m, spec))(met)), met
 
