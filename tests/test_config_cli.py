@@ -94,3 +94,23 @@ def test_shipped_two_link_mjcf_matches_generator():
     a = cfg["arm"]
     phys = TL.TwoLinkPhysical(a["m1"], a["m2"], a["l1"], a["l2"], a["lc1"], a["lc2"], a["I1"], a["I2"], a["f1"], a["f2"])
     assert (ROOT / "ncptc_jax" / "models" / "two_link.xml").read_text() == TL.mjcf(phys)
+
+
+def test_compare_every_controller_on_an_mjcf_arm_with_the_mjx_plant(tmp_path):
+    """`ncptc compare` on an arm read from MJCF (the shipped two_link.xml, base regressor
+    derived automatically) stepped by mjx.step: every controller runs, finite, and the
+    outputs are written. (The 6- and 7-joint arms compile for about a minute each per
+    controller on CI's CPU, so they are exercised by `ncptc run` in the README instead.)"""
+    raw = (ROOT / "configs" / "case1_regulation.toml").read_text()
+    raw = raw.replace('kind = "two_link"', 'kind = "mjcf"\nmodel = "two_link"')
+    raw = raw.replace('kind = "closed_form"', 'kind = "mjx"').replace("horizon = 7.0", "horizon = 0.02")
+    raw = raw.replace('lower = "zero"', 'lower = "symmetric"').replace("T_e = 0.3", "T_e = 0.02")
+    cfgp = tmp_path / "mjcf.toml"
+    cfgp.write_text(raw)
+    assert cli.main(["compare", str(cfgp), "--out", str(tmp_path / "c")]) == 0
+    res = json.loads((tmp_path / "c" / "comparison.json").read_text())["controllers"]
+    assert set(res) == {"nclptc", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning"}
+    for name, m in res.items():
+        assert m["nonfinite_steps"] == 0, name
+        assert all(abs(x) < 1.0 for x in m["rmse"]), name
+    assert (tmp_path / "c" / "comparison.md").read_text().count("|") > 20
