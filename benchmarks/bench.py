@@ -68,7 +68,9 @@ def _hlo_counts(f, p):
             "library_calls": sum(txt.count(k) for k in ("cusolver", "lapack", "cublas"))}
 
 
-def loop_case(name, plant, batches, steps, shard=False, unroll=1, **over):
+def loop_case(name, plant, batches, steps, shard=False, unroll=1, sink=None, **over):
+    """Rows of the loop benchmark; `sink(rows)` is called after each batch size, so a part
+    cut off by a time limit keeps what it measured."""
     cfg = _cfg(name, steps, **{"plant.kind": plant, **over})
     b = B.build(cfg)
     f = RO.make_rollout(b.scenario, batched=True, unroll=unroll)
@@ -84,6 +86,8 @@ def loop_case(name, plant, batches, steps, shard=False, unroll=1, **over):
                      "env_steps_per_s": bs * steps / best, "memory_per_env_bytes": _memory_per_env(f, p, bs)})
         print(f"  {name}/{plant} batch {bs:6d}: {bs * steps / best:12.4g} env-steps/s (first call {first:.1f}s)",
               flush=True)
+        if sink is not None:
+            sink(rows)
     return rows
 
 
@@ -205,6 +209,12 @@ def main(args):
     def save():
         atomic_write_json(path, res)
 
+    def sink(key):
+        def f(rows):
+            res[key] = rows
+            save()
+        return f
+
     steps = 200 if quick else 1000
     if gpu:
         batches = [1, 256, 4096, 16384, 65536, 262144, 1048576] if not quick else [1, 1024, 16384]
@@ -216,7 +226,8 @@ def main(args):
         print(f"  numpy reference: {res['numpy_reference_steps_per_s']:.4g} steps/s", flush=True)
         save()
     if "closed" in parts:
-        res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps, **over)
+        res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps,
+                                             sink=sink("closed_form_2link"), **over)
         b1024 = [r for r in res["closed_form_2link"] if r["batch"] == 1024]
         if b1024 and "numpy_reference_steps_per_s" in res:
             res["speedup_vs_numpy_at_1024"] = b1024[0]["env_steps_per_s"] / res["numpy_reference_steps_per_s"]
@@ -227,14 +238,14 @@ def main(args):
         save()
     mjx_b = [1, 256, 4096] if gpu else ([1, 64] if quick else [1, 64, 512])
     if "mjx2" in parts:
-        res["mjx_2link"] = loop_case("case1_regulation", "mjx", mjx_b, steps, **over)
+        res["mjx_2link"] = loop_case("case1_regulation", "mjx", mjx_b, steps, sink=sink("mjx_2link"), **over)
         res["bare_mjx_2link"] = bare_mjx("case1_regulation", mjx_b, steps)
         res["c_mj_step_2link_steps_per_s"] = c_mj_step("case1_regulation", 20000)
         save()
     if "mjx6" in parts and (not quick or gpu):
         b6 = [256, 4096] if gpu else [1, 8]
         s6 = 200 if gpu else 50
-        res["mjx_6joint"] = loop_case("vp6242_tracking", "mjx", b6, s6, **over)
+        res["mjx_6joint"] = loop_case("vp6242_tracking", "mjx", b6, s6, sink=sink("mjx_6joint"), **over)
         res["bare_mjx_6joint"] = bare_mjx("vp6242_tracking", b6, s6)
         res["c_mj_step_6joint_steps_per_s"] = c_mj_step("vp6242_tracking", 20000)
         save()
