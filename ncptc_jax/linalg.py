@@ -5,8 +5,10 @@ Two methods, chosen statically (`method`):
 * ``"lapack"``: ``jnp.linalg.eigh`` (LAPACK on CPU, cuSOLVER on GPU). Exact to round-off,
   but on a GPU each call is a library kernel outside XLA's fusions.
 * ``"jacobi"``: cyclic Jacobi with the round-robin (parallel) ordering and a fixed number of
-  sweeps, written in plain jnp (static permutations, elementwise rotations), so XLA fuses it
-  with the rest of the control step and it vectorises over a batch like any other op.
+  sweeps, written in plain jnp (static permutations, elementwise rotations): no library
+  call, so it vectorises over a batch like any other op and never meets LAPACK's threading
+  (see eigvalsh_min). On an H100 it was 2.4x slower than cuSOLVER inside the control loop
+  (README, Performance), so 'lapack' stays the default of the learning step.
   Jacobi converges quadratically; `sweeps` (default 8 for m <= 8, 10 up to 16, 15 above)
   reaches round-off in float32 and float64 on random, repeated-eigenvalue and
   ill-conditioned (1e8) matrices (tests/test_linalg.py). The sweeps run as a loop, the

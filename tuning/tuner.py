@@ -52,8 +52,8 @@ def softplus_inv(y):
     return np.where(y > 30, y, np.log(np.expm1(np.maximum(y, 1e-12))))
 
 
-# controller -> its tuned positive gains: (name in u, field of the gains NamedTuple, or
-# "learn.Gamma" for the adaptation gain); names are also the config keys of its table
+# controller -> its tuned positive gains: each name is a field of the controller's gains
+# NamedTuple ("Gamma": the adaptation gain gains.learn.Gamma) and the key of its config table
 BASELINE_GAINS = {
     "ftsmc": ("k", "Ka", "Kb", "Kc"),
     "ftsmppc": ("k", "K0", "K1", "K2"),
