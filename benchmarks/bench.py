@@ -58,10 +58,10 @@ def _memory_per_env(f, p, batch):
         return None
 
 
-def _hlo_counts(f, p):
-    """Kernel-level size of the compiled rollout: fusions and library (custom) calls."""
+def _hlo_counts(compiled):
+    """Kernel-level size of a compiled rollout: fusions and library (custom) calls."""
     try:
-        txt = f.lower(p).compile().as_text()
+        txt = compiled.as_text()
     except Exception:  # noqa: BLE001
         return {}
     return {"fusions": txt.count(" fusion("), "custom_calls": txt.count("custom-call("),
@@ -183,10 +183,14 @@ def ablation(batch, steps, unrolls=(1, 4)):
             b = B.build(cfg)
             f = RO.make_rollout(b.scenario, batched=True, unroll=u)
             p = RO.batch_params(b.params, batch)
-            first, best = _time(f, p)
-            row = {"variant": label, "unroll": u, "batch": batch, "steps": steps, "compile_plus_first_s": first,
-                   "run_s": best, "env_steps_per_s": batch * steps / best, "us_per_step": 1e6 * best / steps,
-                   **_hlo_counts(f, p)}
+            t0 = time.perf_counter()
+            compiled = f.lower(p).compile()  # compiled once: timed and inspected
+            compile_s = time.perf_counter() - t0
+            first, best = _time(compiled, p)
+            row = {"variant": label, "unroll": u, "batch": batch, "steps": steps,
+                   "compile_plus_first_s": compile_s + first, "run_s": best,
+                   "env_steps_per_s": batch * steps / best, "us_per_step": 1e6 * best / steps,
+                   **_hlo_counts(compiled)}
             rows.append(row)
             print(f"  ablation {label:45s} unroll {u}: {row['env_steps_per_s']:10.4g} env-steps/s, "
                   f"{row['us_per_step']:8.1f} us/step, {row.get('fusions')} fusions, "

@@ -74,8 +74,6 @@ def tuned_config(raw, u, spec, name="nclptc"):
         sec = raw.setdefault(name, {})
         defaults = C.SCHEMA[name]
         for k, mult in c.items():
-            if k == "Gamma" and "Gamma" not in defaults:
-                continue
             v = sec.get(k, defaults[k][1])
             sec[k] = [float(x) * mult for x in v] if isinstance(v, (list, tuple)) else float(v) * mult
         raw.pop("tuning", None)
