@@ -116,3 +116,27 @@ def test_public_arm_from_mjcf_against_mj_inverse(source):
         M = np.zeros((arm.n, arm.n))
         mujoco.mj_fullM(m, d, M)
         np.testing.assert_allclose(arm.mass_matrix(jnp.asarray(q)), M, atol=TOL)
+
+
+def test_panda_config_nominal_inertia_is_sampled_data_stable():
+    """README claim: the shipped Panda Lambda keeps eig(H^-1 Lambda) <= 1.24 over 200 random
+    poses within 0.7 rad of the offset pose, so dt (kappa_cap/dt + k0) eig <= 2 (stable)."""
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = tomllib.loads((root / "configs" / "panda_tracking.toml").read_text())
+    lam = np.asarray(cfg["controller"]["Lambda"])
+    q0 = np.asarray(cfg["reference"]["offset"])
+    m = mujoco.MjModel.from_xml_path(str(root / "ncptc_jax" / "models" / "panda.xml"))
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(200):
+        d.qpos[:] = q0 + rng.uniform(-0.7, 0.7, 7)
+        mujoco.mj_forward(m, d)
+        M = np.zeros((7, 7))
+        mujoco.mj_fullM(m, d, M)
+        worst = max(worst, np.linalg.eigvals(np.linalg.solve(M, np.diag(lam))).real.max())
+    gain = cfg["nclptc"]["kappa_cap"] + cfg["run"]["dt"] * cfg["nclptc"]["k0"]
+    assert worst <= 1.25 and gain * worst < 2.0
