@@ -39,10 +39,22 @@ def sat(x):
     return jnp.clip(x, -1.0, 1.0)
 
 
+def soft_sat(x, r=0.5):
+    """C^1 unit saturation: x for |x| <= 1 - r, 1 for |x| >= 1 + r, and the quadratic
+    sign(x) (a - (a - 1 + r)^2 / (4 r)) between (a = |x|); within r/4 of sat everywhere."""
+    a = jnp.abs(x)
+    mid = a - (a - 1.0 + r) ** 2 / (4.0 * r)
+    y = jnp.where(a <= 1.0 - r, a, jnp.where(a >= 1.0 + r, 1.0, mid))
+    return jnp.sign(x) * y
+
+
 def switch_fn(kind: str):
-    """The smooth stand-in for sgn used in boundary layers: 'sat' or 'tanh' (static)."""
+    """The stand-in for sgn used in boundary layers (static): 'sat', 'tanh' or 'softsat'
+    (soft_sat, r = 0.5: C^1, the tuner's default gradient surrogate for sat)."""
     if kind == "sat":
         return sat
     if kind == "tanh":
         return jnp.tanh
-    raise ValueError(f"switch must be 'sat' or 'tanh', got {kind!r}")
+    if kind == "softsat":
+        return soft_sat
+    raise ValueError(f"switch must be 'sat', 'tanh' or 'softsat', got {kind!r}")

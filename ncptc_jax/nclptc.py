@@ -52,7 +52,7 @@ class NCLPTC:
     """Static structure of NCLPTC.
 
     arm: the arm protocol (regressor);  dt: control period [s];  t_d: window [s];
-    blocks: K of the excitation ring;  switch: 'sat' | 'tanh';  learning_step:
+    blocks: K of the excitation ring;  switch: 'sat' | 'tanh' | 'softsat';  learning_step:
     'implicit' | 'explicit';  freeze: 'fixed' | 'best';  learn: False freezes theta_hat
     (pure predefined-time control with a fixed model);  monitor: compute lambda_min each step;
     eigh: 'lapack' | 'jacobi', the eigensolver of the learning step (linalg; the monitor's

@@ -85,3 +85,13 @@ class MJXPlant:
         from mujoco import mjx
         d = d.replace(qfrc_applied=tau.astype(d.qfrc_applied.dtype))
         return mjx.step(model, d)
+
+
+def scale_payload(params, s):
+    """Plant parameters with the payload scaled by the scalar s: theta * s for the closed
+    form; for an mjx.Model its body masses, body inertias and joint damping times s, the
+    same change (every inertial and friction parameter is linear in them)."""
+    if hasattr(params, "body_mass"):
+        return params.replace(body_mass=params.body_mass * s, body_inertia=params.body_inertia * s,
+                              dof_damping=params.dof_damping * s)
+    return params * s

@@ -89,7 +89,11 @@ print({k: res[k] for k in ["train_initial_cost", "train_final_cost", "heldout_in
 print("black box at equal budget:", res["blackbox"])""",
 """h = res["history"]
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
-ax[0].plot([x["iter"] for x in h], [x["cost"] for x in h]); ax[0].set_title("training cost"); ax[0].set_xlabel("iteration")
+ax[0].plot([x["iter"] for x in h], [x["cost"] for x in h], label="cost (sat, as configured)")
+if "surrogate_cost" in h[0]:  # the tuner follows the gradient of the C^1 switch (tuning/tuner.py)
+    ax[0].plot([x["iter"] for x in h], [x["surrogate_cost"] for x in h], "--", label="surrogate (softsat)")
+ax[0].axvline(res["selected_iter"], color="k", ls=":", label="selected iterate")
+ax[0].legend(); ax[0].set_title("training cost"); ax[0].set_xlabel("iteration")
 ax[1].plot([x["iter"] for x in h], [x["omega_margin"] for x in h], label="omega margin")
 ax[1].plot([x["iter"] for x in h], [x["iota_margin"] for x in h], label="iota - 1")
 ax[1].legend(); ax[1].set_title("constraints (positive at every iterate)")

@@ -34,7 +34,7 @@ def test_phi_closed_form():
 
 def test_phi_finite_value_and_gradient_at_zero():
     g = gains()
-    for sw in ("sat", "tanh"):
+    for sw in ("sat", "tanh", "softsat"):
         v = S.phi(g, jnp.zeros(2), sw)
         np.testing.assert_array_equal(v, [0.0, 0.0])
         gr = jax.jacfwd(lambda z: S.phi(g, z, sw))(jnp.zeros(2))
@@ -96,3 +96,18 @@ def test_sliding_finite_at_zero_error():
     np.testing.assert_allclose(sl.s, 0.0, atol=1e-15)
     gr = jax.grad(lambda q: jnp.sum(S.sliding(ppf, g, d_lo, d_hi, ref, t, q, qd_d).qdd_r))(q_d)
     assert np.all(np.isfinite(gr))
+
+
+def test_soft_sat_is_c1_odd_and_within_r_over_4_of_sat():
+    from ncptc_jax._numerics import sat, soft_sat
+
+    x = jnp.linspace(-3.0, 3.0, 60001, dtype=jnp.float64)
+    for r in (0.1, 0.5):
+        y = soft_sat(x, r)
+        np.testing.assert_allclose(y, -soft_sat(-x, r), atol=0)
+        assert float(jnp.max(jnp.abs(y - sat(x)))) <= r / 4 + 1e-12
+        np.testing.assert_array_equal(np.asarray(soft_sat(jnp.array([0.2, 1.0 + r, 2.5]), r)), [0.2, 1.0, 1.0])
+        d = jax.vmap(jax.grad(lambda v: soft_sat(v, r)))(x)
+        # C^1: the derivative is continuous (no jump larger than its slope times the grid step)
+        assert float(jnp.max(jnp.abs(jnp.diff(d)))) < 2.0 * float(x[1] - x[0]) / (2 * r)
+        assert float(jnp.min(d)) >= 0.0 and float(jnp.max(d)) <= 1.0

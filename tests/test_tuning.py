@@ -1,7 +1,9 @@
 import copy
+import dataclasses
 import json
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -23,20 +25,40 @@ def tiny_cfg(**tun):
     return cfg
 
 
-@pytest.mark.parametrize("mode", ["forward", "reverse"])
-def test_gradients_against_central_differences(mode):
-    cfg, b, spec, train, _ = TC.setup(tiny_cfg())
-    cost = T.make_cost(b.scenario, train, spec)
-    u0 = {k: jnp.asarray(v) for k, v in T.init_u(b.params.gains, spec).items()}
+def _check_against_central_differences(cost, u0, mode, h=1e-5):
+    """Every element of the gradient (scalar or per-joint leaves) against central differences."""
     v, _, g = jax.jit(T.value_and_grad(cost, mode))(u0)
-    c = jax.jit(lambda u: cost(u)[0])
-    for k in u0:
-        h = 1e-5
-        up = dict(u0, **{k: u0[k] + h})
-        dn = dict(u0, **{k: u0[k] - h})
-        fd = (float(c(up)) - float(c(dn))) / (2 * h)
-        assert np.isfinite(float(g[k]))
-        np.testing.assert_allclose(float(g[k]), fd, rtol=2e-3, atol=1e-9 + 1e-6 * abs(float(v)))
+    flat, unravel = jax.flatten_util.ravel_pytree(u0)
+    gflat = jax.flatten_util.ravel_pytree(g)[0]
+    c = jax.jit(lambda x: cost(unravel(x))[0])
+    for i in range(flat.size):
+        e = jnp.zeros_like(flat).at[i].set(h)
+        fd = (float(c(flat + e)) - float(c(flat - e))) / (2 * h)
+        assert np.isfinite(float(gflat[i]))
+        np.testing.assert_allclose(float(gflat[i]), fd, rtol=2e-3, atol=1e-9 + 1e-6 * abs(float(v)))
+    return g
+
+
+@pytest.mark.parametrize("mode,per_joint,surrogate", [("forward", False, "none"), ("reverse", False, "none"),
+                                                      ("forward", True, "softsat")])
+def test_gradients_against_central_differences(mode, per_joint, surrogate):
+    cfg, b, spec, train, _ = TC.setup(tiny_cfg(per_joint=per_joint))
+    scn = T.surrogate(b.scenario, surrogate)
+    assert scn.controller.switch == ("softsat" if surrogate == "softsat" else "sat")
+    u0 = {k: jnp.asarray(v) for k, v in T.init_u(b.params.gains, spec).items()}
+    assert u0["k"].shape == ((2,) if per_joint else ())
+    _check_against_central_differences(T.make_cost(scn, train, spec), u0, mode)
+
+
+def test_surrogate_swaps_only_a_sat_switch():
+    cfg, b, spec, _, _ = TC.setup(tiny_cfg())
+    assert T.surrogate(b.scenario, "none") is b.scenario
+    assert T.surrogate(b.scenario, "tanh").controller.switch == "tanh"
+    assert T.surrogate(b.scenario, "softsat").controller == dataclasses.replace(b.scenario.controller, switch="softsat")
+    cfg2, b2, _, _, _ = TC.setup(_baseline_cfg("ftsmc"))
+    assert T.surrogate(b2.scenario, "softsat") is b2.scenario  # no sat switch field: unchanged
+    with pytest.raises(ValueError, match="surrogate"):
+        T.surrogate(b.scenario, "sign")
 
 
 @pytest.mark.parametrize("scale", [-30.0, 0.0, 30.0])
@@ -51,6 +73,20 @@ def test_constraints_hold_exactly_for_any_u(scale):
         assert iota > 1
         assert float(c["omega"]) >= bound * (1 - 1e-12)
         assert float(c["Tc"]) >= 0.4 and float(c["k"]) > 0 and float(c["mu"]) > 0
+
+
+def test_per_joint_constraints_hold_elementwise():
+    spec = T.TuneSpec(Tc_floor=0.4, per_joint=True)
+    rng = np.random.default_rng(1)
+    for scale in (-30.0, 0.0, 30.0):
+        u = {k: jnp.asarray(scale + 5 * rng.normal(size=3)) for k in ("k", "mu", "lam", "omega")}
+        u.update(Tc=jnp.asarray(scale), Gamma=jnp.asarray(scale))
+        c = {k: np.asarray(v, np.float64) for k, v in T.constrained(u, spec).items()}
+        iota = c["lam"] / (1 + c["mu"])
+        bound = 1 / (c["k"] * (iota - 1)) + np.exp(c["lam"] / (2 * np.e)) / c["k"]
+        assert c["k"].shape == (3,) and np.all(iota > 1) and np.all(c["omega"] >= bound * (1 - 1e-12))
+        om, io = T.margins(u, spec)
+        assert io == pytest.approx(float(np.min(iota - 1))) and om >= -1e-9
 
 
 def test_iterates_keep_constraints_from_adversarial_start(tmp_path):
@@ -77,6 +113,40 @@ def test_resume_equals_uninterrupted(tmp_path):
             np.testing.assert_allclose(ha[k], hb[k], rtol=1e-12)
     np.testing.assert_allclose(a["train_final_cost"], bres["train_final_cost"], rtol=1e-12)
     assert json.loads((tmp_path / "b" / "checkpoint.json").read_text())["iter"] == 3
+
+
+def test_resume_inside_the_black_box_equals_uninterrupted(tmp_path, monkeypatch):
+    cfg = tiny_cfg(blackbox_chunk=2)
+    a = TC.run_tuning(cfg, tmp_path / "a", iters=2, progress=False)
+    real = TC.atomic_write_json
+
+    def stop_after_first_chunk(path, obj):
+        real(path, obj)
+        if obj.get("blackbox", {}).get("done") == 2:
+            raise KeyboardInterrupt  # killed right after the first chunk was checkpointed
+
+    monkeypatch.setattr(TC, "atomic_write_json", stop_after_first_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        TC.run_tuning(cfg, tmp_path / "b", iters=2, progress=False)
+    monkeypatch.setattr(TC, "atomic_write_json", real)
+    st = json.loads((tmp_path / "b" / "checkpoint.json").read_text())
+    assert st["blackbox"]["done"] == 2 < st["blackbox"]["n_eval"]
+    b = TC.run_tuning(cfg, tmp_path / "b", iters=2, resume=True, progress=False)
+    assert b["blackbox"] == a["blackbox"] and b["history"] == a["history"]
+
+
+def test_per_joint_tune_writes_per_joint_gains_and_the_torque_limit(tmp_path):
+    import tomllib
+
+    cfg = tiny_cfg(per_joint=True, iters=2, tau_max=[20.0, 7.0])
+    cfg["_raw"]["tuning"].update(per_joint=True, tau_max=[20.0, 7.0])
+    res = TC.run_tuning(cfg, tmp_path, progress=False)
+    assert res["tau_max"] == [20.0, 7.0] and res["heldout_tau_peak"] <= 20.0
+    assert all(len(h["k"]) == 2 and h["iota_margin"] > 0 for h in res["history"])
+    tuned = tomllib.loads((tmp_path / "tuned.toml").read_text())
+    np.testing.assert_allclose(tuned["nclptc"]["k"], res["final_gains"]["k"], rtol=1e-12)
+    assert tuned["controller"]["tau_max"] == [20.0, 7.0] and "tuning" not in tuned
+    validate(tuned)
 
 
 BASELINES = ["ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning"]
@@ -133,3 +203,18 @@ def test_baseline_tune_writes_a_runnable_config(tmp_path):
     base = base if isinstance(base, list) else [base] * 2
     np.testing.assert_allclose(tuned["composite_learning"]["KD"], np.asarray(base) * mult, rtol=1e-12)
     _validate(tuned)
+
+
+def test_tuning_on_the_mjx_plant_gradients_and_a_run(tmp_path):
+    """The same tuner with the arm stepped by MuJoCo MJX: forward-mode gradients of the
+    surrogate cost against central differences, and two iterations end to end."""
+    cfg = tiny_cfg(iters=2, horizon=0.02)
+    cfg["plant"]["kind"] = "mjx"
+    cfg["_raw"]["plant"]["kind"] = "mjx"
+    _, b, spec, train, _ = TC.setup(cfg)
+    assert type(b.scenario.plant).__name__.lower().startswith("mjx")
+    u0 = {k: jnp.asarray(v) for k, v in T.init_u(b.params.gains, spec).items()}
+    _check_against_central_differences(T.make_cost(T.surrogate(b.scenario, "softsat"), train, spec), u0, "forward")
+    res = TC.run_tuning(cfg, tmp_path, progress=False)
+    assert len(res["history"]) == 2 and res["heldout_ppb_violations"] == 0
+    assert all(h["iota_margin"] > 0 and h["omega_margin"] >= -1e-9 for h in res["history"])

@@ -81,3 +81,24 @@ def test_ik_roundtrip():
     for t in np.linspace(0, 5, 11):
         q = ref.position(jnp.asarray(t))
         np.testing.assert_allclose(R.two_link_fk(q, 0.5, 0.5), ref.cartesian(jnp.asarray(t)), atol=1e-12)
+
+
+def test_mjx_payload_scaling_matches_theta_scaling():
+    """plants.scale_payload on the mjx.Model (masses, inertias, damping x s) is the same plant
+    as the closed form with theta x s: inverse dynamics (with damping) agree."""
+    from mujoco import mjx
+
+    from ncptc_jax import plants as P
+
+    m, _ = _mj()
+    mx = mjx.put_model(m, impl="jax")
+    th = TL.theta_from_physical(PHYS)
+    rng = np.random.default_rng(3)
+    for s in (0.8, 1.25):
+        ms = P.scale_payload(mx, s)
+        for _ in range(5):
+            q, qd, a = rng.uniform(-3, 3, 2), rng.uniform(-5, 5, 2), rng.uniform(-10, 10, 2)
+            d = mjx.make_data(ms).replace(qpos=jnp.asarray(q), qvel=jnp.asarray(qd), qacc=jnp.asarray(a))
+            d = mjx.inverse(ms, d)
+            np.testing.assert_allclose(TL.regressor(q, qd, qd, a) @ (th * s), d.qfrc_inverse, atol=1e-9)
+    np.testing.assert_allclose(P.scale_payload(jnp.asarray(th), 1.25), th * 1.25)

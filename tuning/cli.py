@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -52,8 +53,11 @@ def _finite_list(x):
 def setup(cfg):
     tc = cfg["tuning"]
     spec = T.TuneSpec(Tc_floor=tc["Tc_floor"], w_ise=tc["w_ise"], w_effort=tc["w_effort"], w_tv=tc["w_tv"],
-                      w_barrier=tc["w_barrier"])
+                      w_barrier=tc["w_barrier"], per_joint=tc["per_joint"])
     cfg = copy.deepcopy(cfg)
+    lim = np.asarray(tc["tau_max"], np.float64)
+    if np.all(np.isfinite(lim)):  # the tuning's torque limit replaces the controller's
+        cfg["controller"]["tau_max"] = np.minimum(lim, np.asarray(cfg["controller"]["tau_max"], np.float64)).tolist()
     cfg["run"]["horizon"] = tc["horizon"]
     cfg["run"]["record_every"] = int(round(tc["horizon"] / cfg["run"]["dt"]))
     cfg["learning"]["T_e"] = min(cfg["learning"]["T_e"], tc["horizon"])
@@ -67,9 +71,13 @@ def setup(cfg):
 
 
 def tuned_config(raw, u, spec, name="nclptc"):
-    c = {k: float(v) for k, v in T.constrained(u, spec, name).items()}
+    c = {k: T.as_number(v) for k, v in T.constrained(u, spec, name).items()}
     raw = copy.deepcopy(raw)
     raw.setdefault("controller", {})["name"] = name
+    lim = np.asarray(raw.get("tuning", {}).get("tau_max", np.inf), np.float64)
+    if np.all(np.isfinite(lim)):  # the tuned gains were found under this torque limit: keep it
+        old = np.asarray(raw["controller"].get("tau_max", np.inf), np.float64)
+        raw["controller"]["tau_max"] = np.broadcast_to(np.minimum(lim, old), (len(raw["initial"]["e0"]),)).tolist()
     if name != "nclptc":
         sec = raw.setdefault(name, {})
         defaults = C.SCHEMA[name]
@@ -79,7 +87,8 @@ def tuned_config(raw, u, spec, name="nclptc"):
         raw.pop("tuning", None)
         return raw
     n = len(raw["ppf"]["chi0"])
-    raw["nclptc"].update(k=[c["k"]] * n, mu=[c["mu"]] * n, lam=[c["lam"]] * n, omega=[c["omega"]] * n, Tc=c["Tc"])
+    per = lambda v: v if isinstance(v, list) else [v] * n
+    raw["nclptc"].update(k=per(c["k"]), mu=per(c["mu"]), lam=per(c["lam"]), omega=per(c["omega"]), Tc=c["Tc"])
     raw["nclptc"].pop("omega_factor", None)
     raw["learning"]["Gamma"] = float(raw["learning"]["Gamma"]) * c["Gamma"]
     raw.pop("tuning", None)
@@ -87,6 +96,7 @@ def tuned_config(raw, u, spec, name="nclptc"):
 
 
 def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
+    t_start = time.perf_counter()
     cfg, b, spec, train, held = setup(cfg)
     name = cfg["controller"]["name"]
     tc = cfg["tuning"]
@@ -94,7 +104,9 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     scn = b.scenario
     cost_tr = jax.jit(T.make_cost(scn, train, spec, name))
     cost_ho = jax.jit(T.make_cost(scn, held, spec, name))
-    vg = jax.jit(T.value_and_grad(T.make_cost(scn, train, spec, name), tc["grad_mode"]))
+    gscn = T.surrogate(scn, tc["grad_surrogate"])  # gradients of the smooth surrogate (tuner docstring)
+    use_sur = gscn is not scn
+    vg = jax.jit(T.value_and_grad(T.make_cost(gscn, train, spec, name), tc["grad_mode"]))
     sched = optax.cosine_decay_schedule(tc["lr"], max(tc["iters"], 1), alpha=0.1)
     # a step whose cost or gradient is not finite (a diverged rollout) is skipped
     opt = optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(tc["clip"]), optax.adam(sched)), 10**9)
@@ -106,43 +118,76 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         ref_leaves, treedef = jax.tree_util.tree_flatten(opt.init(u0))
         leaves = [jnp.asarray(x, dtype=r.dtype) for x, r in zip(st["opt_leaves"], ref_leaves)]
         opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
-        history, start, rollouts = st["history"], st["iter"], st["rollouts_used"]
+        history, start, rollouts, best = st["history"], st["iter"], st["rollouts_used"], st.get("best")
     else:
-        u, opt_state, history, start, rollouts = u0, opt.init(u0), [], 0, 0
-    p = len(u0)
-    per_iter = tc["batch"] * ((p + 1) if tc["grad_mode"] == "forward" else 2)
+        u, opt_state, history, start, rollouts, best = u0, opt.init(u0), [], 0, 0, None
+    flat0, unravel = jax.flatten_util.ravel_pytree(u0)
+    p = flat0.size  # decision variables (jacfwd carries p tangents)
+    # rollouts per iteration: the gradient (p + 1 tangent-carrying for jacfwd, forward +
+    # backward for reverse) and, with a surrogate, one more batch for the true cost
+    per_iter = tc["batch"] * (((p + 1) if tc["grad_mode"] == "forward" else 2) + int(use_sur))
     t0 = time.perf_counter()
     bar = tqdm(range(start, iters), desc="tune", disable=not progress, initial=start, total=iters)
     for it in bar:
         v, met, g = vg(u)
+        sur = {}
+        if use_sur:
+            sur = {"surrogate_cost": float(v) if np.isfinite(float(v)) else None}
+            v = cost_tr(u)[0]
         om, io = T.margins(u, spec, name)
-        history.append({"iter": it, "cost": float(v) if np.isfinite(float(v)) else None,
-                        **{k: float(x) for k, x in T.constrained(u, spec, name).items()},
+        history.append({"iter": it, "cost": float(v) if np.isfinite(float(v)) else None, **sur,
+                        **{k: T.as_number(x) for k, x in T.constrained(u, spec, name).items()},
                         "omega_margin": om, "iota_margin": io})
+        if np.isfinite(float(v)) and (best is None or float(v) < best["cost"]):
+            # the selected iterate: lowest true training cost seen (never the held-out batch)
+            best = {"iter": it, "cost": float(v), "u": {k: T.as_number(x) for k, x in u.items()}}
         upd, opt_state = opt.update(g, opt_state, u)
         u = optax.apply_updates(u, upd)
         rollouts += per_iter
         bar.set_postfix(cost=f"{float(v):.4g}")
         leaves = jax.tree_util.tree_leaves(opt_state)
-        atomic_write_json(ckpt, {"iter": it + 1, "u": {k: float(x) for k, x in u.items()},
+        atomic_write_json(ckpt, {"iter": it + 1, "u": {k: T.as_number(x) for k, x in u.items()},
                                  "opt_leaves": [_finite_list(x) for x in leaves], "history": history,
-                                 "rollouts_used": rollouts})
+                                 "rollouts_used": rollouts, "best": best})
     wall = time.perf_counter() - t0
-    final_tr = float(cost_tr(u)[0])
+    last_tr = float(cost_tr(u)[0])  # the iterate after the last step (not in the history)
+    if best is not None and not (np.isfinite(last_tr) and last_tr < best["cost"]):
+        u = {k: jnp.asarray(v, b.dtype) for k, v in best["u"].items()}
+        selected, final_tr = best["iter"], best["cost"]
+    else:
+        selected, final_tr = iters, last_tr  # selected_iter == iters: the iterate after the last step
     init_tr = float(cost_tr(u0)[0])
     ho_final, ho_met = cost_ho(u)
-    ho_init = float(cost_ho(u0)[0])
-    # black box at equal budget: random search around the start, batch evaluations
+    ho_init, ho_met0 = cost_ho(u0)
+    ho_init = float(ho_init)
+    # black box at equal budget: random search around the start, u0 + 0.7 N(0, I), the
+    # candidates evaluated `blackbox_chunk` at a time in one vmapped call (on a GPU the
+    # rollouts of a chunk run in parallel); its progress is checkpointed per chunk
     n_eval = max(1, rollouts // tc["batch"])
-    key = jax.random.PRNGKey(tc["seed"] + 7)
-    best_u, best_c = u0, init_tr
-    for i in range(n_eval):
-        key, sub = jax.random.split(key)
-        noise = jax.random.normal(sub, (p,), b.dtype)
-        cand = {k: u0[k] + 0.7 * noise[j] for j, k in enumerate(sorted(u0))}
-        c = float(cost_tr(cand)[0])
-        if np.isfinite(c) and c < best_c:
-            best_u, best_c = cand, c
+    keys = jax.random.split(jax.random.PRNGKey(tc["seed"] + 7), n_eval)
+    noise = jax.vmap(lambda kk: jax.random.normal(kk, (p,), b.dtype))(keys)  # (n_eval, p)
+    cands = jax.vmap(unravel)(flat0[None] + 0.7 * noise)  # u pytree, leaves (n_eval, ...)
+    bb = json.loads(ckpt.read_text()).get("blackbox") if ckpt.exists() else None
+    if bb is None or bb.get("n_eval") != n_eval:
+        bb = {"n_eval": n_eval, "done": 0, "best": -1, "best_cost": init_tr}
+    chunk = tc["blackbox_chunk"]
+    cost_many = jax.jit(jax.vmap(lambda uu: T.make_cost(scn, train, spec, name)(uu)[0]))
+    bar = tqdm(total=n_eval, initial=bb["done"], desc="random search", disable=not progress)
+    while bb["done"] < n_eval:
+        lo = bb["done"]
+        idx = np.minimum(np.arange(lo, lo + chunk), n_eval - 1)  # a short last chunk repeats its end
+        cs = np.asarray(cost_many({k: v[idx] for k, v in cands.items()}), dtype=np.float64)
+        for i, c in zip(idx[: min(chunk, n_eval - lo)], cs):
+            if np.isfinite(c) and c < bb["best_cost"]:
+                bb["best"], bb["best_cost"] = int(i), float(c)
+        bb["done"] = min(n_eval, lo + chunk)
+        bar.update(bb["done"] - lo)
+        st = json.loads(ckpt.read_text())
+        st["blackbox"] = bb
+        atomic_write_json(ckpt, st)
+    bar.close()
+    best_u = u0 if bb["best"] < 0 else {k: v[bb["best"]] for k, v in cands.items()}
+    best_c = bb["best_cost"]
     bb_ho = float(cost_ho(best_u)[0])
     fin = lambda x: float(x) if np.isfinite(float(x)) else None
     result = {
@@ -150,12 +195,16 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         "heldout_initial_cost": fin(ho_init), "heldout_final_cost": fin(ho_final),
         "heldout_ppb_violations": int(np.sum(np.asarray(ho_met.violations))),
         "heldout_tau_peak": float(np.max(np.asarray(ho_met.tau_peak))),
-        "rollouts_used": rollouts, "grad_mode": tc["grad_mode"], "wall_time_s": wall,
+        "heldout_initial_tau_peak": float(np.max(np.asarray(ho_met0.tau_peak))),
+        "tau_max": np.asarray(cfg["controller"]["tau_max"], np.float64).tolist(),
+        "rollouts_used": rollouts, "grad_mode": tc["grad_mode"],
+        "grad_surrogate": tc["grad_surrogate"] if use_sur else "none", "selected_iter": selected,
+        "wall_time_s": wall, "total_wall_s": time.perf_counter() - t_start,
         "device": str(jax.devices()[0].device_kind),
         "blackbox": {"method": "random_search", "rollouts_used": n_eval * tc["batch"], "heldout_cost": fin(bb_ho),
-                     "train_cost": fin(best_c)},
+                     "train_cost": fin(best_c), "gains": {k: T.as_number(x) for k, x in T.constrained(best_u, spec, name).items()}},
         "controller": name,
-        "final_gains": {k: float(x) for k, x in T.constrained(u, spec, name).items()},
+        "final_gains": {k: T.as_number(x) for k, x in T.constrained(u, spec, name).items()},
     }
     atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u, spec, name)))
     atomic_write_json(out / "tuning.json", result)

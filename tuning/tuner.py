@@ -1,7 +1,8 @@
 """Gradient-based gain tuning through batched rollouts (spec §10), for NCLPTC and for
 every baseline.
 
-Decision variables u (unconstrained, a pytree of scalars) map to gains that satisfy the
+Decision variables u (unconstrained: a pytree of scalars, or of (n,) leaves for k, mu, lam,
+omega with TuneSpec.per_joint) map to gains that satisfy the
 constraints *by construction* at every iterate. NCLPTC (the predefined-time constraints):
 
     k     = k_min + softplus(u_k)
@@ -21,9 +22,23 @@ total variation of tau, a barrier on the performance-bound margin); torques are 
 by `controller.tau_max` inside the loop. Gradients: forward mode (jax.jacfwd over the few
 decision variables: p rollouts' work, no per-step memory) or reverse mode (jax.grad
 through the scan).
+
+Surrogate gradients (`surrogate`): NCLPTC's boundary-layer switch sat(zeta/delta) has a
+kink at |zeta| = delta that the 1 kHz loop crosses many times, so the cost as a function of
+the gains is a sawtooth at fine scale (measured on Case 1, 0.5 s rollouts, float64: ripple
+about 4e-4 of each rollout's cost, period about 0.03 in u) and the pathwise derivative --
+exact, it matches central differences at h = 1e-5 -- is the slope of one tooth, not of the
+trend: at u0 it was 0.56x the trend slope in u_lam and 0.33x in u_k, and at the iterate
+where the first tuner turned back its sign in u_lam was opposite to the trend's. The tuner
+therefore follows the gradient of the same controller with sat replaced by a smooth switch
+('softsat': C^1, within 1/8 of sat; or 'tanh'), whose ripple is 100x smaller and whose
+pathwise gradient matches the sat cost's trend (softsat: 3.34e-5 vs 3.38e-5 in u_lam,
+-2.40e-6 vs -2.65e-6 in u_k), while every reported cost, the iterate selection, the
+held-out check and the black box evaluate the controller as configured (sat).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -31,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ncptc_jax import plants as P
 from ncptc_jax import rollout as RO
 from ncptc_jax.sliding import omega_bound
 
@@ -45,6 +61,7 @@ class TuneSpec(NamedTuple):
     w_tv: float = 1e-5
     w_barrier: float = 1e-3
     barrier_level: float = 0.05
+    per_joint: bool = False  # NCLPTC: k, mu, lam, omega one per joint (else one shared scalar each)
 
 
 def softplus_inv(y):
@@ -76,20 +93,17 @@ def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
     if name != "nclptc":
         return {k: 0.0 for k in BASELINE_GAINS[name]}
     smc = gains.smc
-    k = float(np.mean(smc.k))
-    mu = float(np.mean(smc.mu))
-    lam = float(np.mean(smc.lam))
-    om = float(np.mean(smc.omega))
+    red = (lambda x: np.asarray(x, np.float64)) if spec.per_joint else (lambda x: float(np.mean(x)))
+    k, mu, lam, om = red(smc.k), red(smc.mu), red(smc.lam), red(smc.omega)
     iota = lam / (1 + mu)
-    bound = float(omega_bound(k, lam, mu))
-    return {
-        "k": float(softplus_inv(max(k - spec.k_min, 1e-6))),
-        "mu": float(softplus_inv(max(mu - spec.mu_min, 1e-6))),
-        "lam": float(softplus_inv(max(iota - 1 - spec.iota_margin_min, 1e-6))),
-        "omega": float(softplus_inv(max(om - bound, 1e-6))),
-        "Tc": float(softplus_inv(max(float(gains.Tc) - spec.Tc_floor, 1e-6))),
-        "Gamma": 0.0,
-    }
+    bound = np.asarray(omega_bound(k, lam, mu), np.float64)
+    inv = lambda y: softplus_inv(np.maximum(y, 1e-6))
+    out = {"k": inv(k - spec.k_min), "mu": inv(mu - spec.mu_min), "lam": inv(iota - 1 - spec.iota_margin_min),
+           "omega": inv(om - bound)}
+    out = {key: (v.tolist() if spec.per_joint else float(v)) for key, v in out.items()}
+    out["Tc"] = float(softplus_inv(max(float(gains.Tc) - spec.Tc_floor, 1e-6)))
+    out["Gamma"] = 0.0
+    return out
 
 
 def constrained(u, spec: TuneSpec, name: str = "nclptc"):
@@ -119,21 +133,40 @@ def apply(gains, u, spec: TuneSpec, name: str = "nclptc"):
                 gains = gains._replace(**{k: old * mult.astype(old.dtype)})
         return gains
     dt = gains.smc.k.dtype
-    full = lambda v: jnp.full(gains.smc.k.shape, v, dtype=dt)
+    full = lambda v: jnp.broadcast_to(jnp.asarray(v, dt), gains.smc.k.shape)  # scalar or (n,)
     smc = gains.smc._replace(k=full(c["k"]), mu=full(c["mu"]), lam=full(c["lam"]), omega=full(c["omega"]))
     learn = gains.learn._replace(Gamma=gains.learn.Gamma * c["Gamma"].astype(dt), Tc=c["Tc"].astype(dt))
     return gains._replace(smc=smc, Tc=c["Tc"].astype(dt), learn=learn)
 
 
 def margins(u, spec: TuneSpec, name: str = "nclptc"):
-    """(omega_margin, iota_margin) as the tuning.json reports them (None for a baseline,
-    which has no predefined-time bound)."""
+    """(omega_margin, iota_margin) as the tuning.json reports them, the smallest over the
+    joints with per-joint gains (None for a baseline, which has no predefined-time bound)."""
     if name != "nclptc":
         return None, None
     c = constrained(u, spec)
     iota = c["lam"] / (1 + c["mu"])
     om = c["omega"] - (1.0 / (c["k"] * (iota - 1.0)) + jnp.exp(c["lam"] / (2 * math.e)) / c["k"])
-    return float(om), float(iota - 1.0)
+    return float(jnp.min(om)), float(jnp.min(iota - 1.0))
+
+
+def as_number(x):
+    """A gain for JSON/TOML: a float, or a list of floats for a per-joint gain."""
+    a = np.asarray(x, np.float64)
+    return float(a) if a.ndim == 0 else a.tolist()
+
+
+def surrogate(scn: RO.Scenario, kind: str = "tanh") -> RO.Scenario:
+    """The scenario whose gradients the tuner follows: kind 'softsat' or 'tanh' replaces a
+    controller's switch 'sat' by that smooth switch (same boundary layer delta; see the
+    module docstring); 'none' (or a controller without a sat switch, as the baselines)
+    returns `scn` itself."""
+    if kind not in ("softsat", "tanh", "none"):
+        raise ValueError(f"surrogate must be 'softsat', 'tanh' or 'none', got {kind!r}")
+    c = scn.controller
+    if kind == "none" or getattr(c, "switch", None) != "sat":
+        return scn
+    return dataclasses.replace(scn, controller=dataclasses.replace(c, switch=kind))
 
 
 def rollout_cost(metrics: RO.Metrics, spec: TuneSpec):
@@ -179,12 +212,14 @@ def value_and_grad(cost, mode: str):
 
 def make_batch(params, n: int, key, e0_spread: float, payload_spread: float, q_d0):
     """A batch of n RolloutParams: initial errors scaled by U(1 - s, 1) and payload
-    (plant parameters) scaled by U(1 - p, 1 + p)."""
+    (plant parameters, `plants.scale_payload`: theta or the MJX model's masses) scaled by
+    U(1 - p, 1 + p)."""
     k1, k2 = jax.random.split(key)
     e0 = params.q0 - q_d0
     sc = jax.random.uniform(k1, (n, 1), minval=1.0 - e0_spread, maxval=1.0, dtype=params.q0.dtype)
     pay = jax.random.uniform(k2, (n, 1), minval=1.0 - payload_spread, maxval=1.0 + payload_spread,
                              dtype=params.q0.dtype)
     b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), params)
-    return b._replace(q0=q_d0[None] + sc * e0[None], plant_params=params.plant_params[None] * pay,
-                      plant_params_after=params.plant_params_after[None] * pay)
+    scale = jax.vmap(P.scale_payload, in_axes=(None, 0))  # theta (closed form) or mjx.Model masses
+    return b._replace(q0=q_d0[None] + sc * e0[None], plant_params=scale(params.plant_params, pay[:, 0]),
+                      plant_params_after=scale(params.plant_params_after, pay[:, 0]))
