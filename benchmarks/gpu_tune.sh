@@ -5,11 +5,11 @@
 # the random-search chunk is raised (same candidates, hence the same results, as the
 # default chunk). Copies each case's tuning.json and log to OUT (few files: the device
 # tool brings back at most 8).
-# usage: benchmarks/gpu_tune.sh WORK OUT [LIMIT_S]
+# usage: [CASES="case1_regulation case2_tracking"] benchmarks/gpu_tune.sh WORK OUT [LIMIT_S]
 set -u
 work=${1:?WORK}; out=${2:?OUT}; lim=${3:-280}
 mkdir -p "$work" "$out"
-for c in case1_regulation case2_tracking; do
+for c in ${CASES:-case1_regulation case2_tracking}; do
   sed 's/^seed = 1/seed = 1\nblackbox_chunk = 4096/' "configs/$c.toml" > "$work/$c.toml"
   res=""; [ -f "$work/$c/checkpoint.json" ] && res="--resume"
   { time timeout "$lim" python3 -m ncptc_jax.cli tune "$work/$c.toml" --out "$work/$c" $res ; } \

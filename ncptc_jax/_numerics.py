@@ -44,8 +44,8 @@ def soft_sat(x, r=0.5):
     sign(x) (a - (a - 1 + r)^2 / (4 r)) between (a = |x|); within r/4 of sat everywhere."""
     a = jnp.abs(x)
     mid = a - (a - 1.0 + r) ** 2 / (4.0 * r)
-    y = jnp.where(a <= 1.0 - r, a, jnp.where(a >= 1.0 + r, 1.0, mid))
-    return jnp.sign(x) * y
+    outer = jnp.sign(x) * jnp.where(a >= 1.0 + r, 1.0, mid)
+    return jnp.where(a <= 1.0 - r, x, outer)  # x itself near 0: slope 1 at x = 0 (sign(x)|x| has 0 there)
 
 
 def switch_fn(kind: str):

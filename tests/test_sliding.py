@@ -111,3 +111,5 @@ def test_soft_sat_is_c1_odd_and_within_r_over_4_of_sat():
         # C^1: the derivative is continuous (no jump larger than its slope times the grid step)
         assert float(jnp.max(jnp.abs(jnp.diff(d)))) < 2.0 * float(x[1] - x[0]) / (2 * r)
         assert float(jnp.min(d)) >= 0.0 and float(jnp.max(d)) <= 1.0
+        assert float(jax.grad(lambda v: soft_sat(v, r))(0.0)) == 1.0  # also exactly at 0
+        assert float(jax.jacfwd(lambda v: soft_sat(v, r))(0.0)) == 1.0

@@ -19,7 +19,7 @@ delta, sigma) are not tuned.
 
 The cost is the batch mean of weighted streaming metrics of each rollout (ISE, effort,
 total variation of tau, a barrier on the performance-bound margin); torques are limited
-by `controller.tau_max` inside the loop. Gradients: forward mode (jax.jacfwd over the few
+by `controller.tau_max` inside the loop (the tuning table's `tau_max` replaces it). Gradients: forward mode (jax.jacfwd over the few
 decision variables: p rollouts' work, no per-step memory) or reverse mode (jax.grad
 through the scan).
 
@@ -156,7 +156,7 @@ def as_number(x):
     return float(a) if a.ndim == 0 else a.tolist()
 
 
-def surrogate(scn: RO.Scenario, kind: str = "tanh") -> RO.Scenario:
+def surrogate(scn: RO.Scenario, kind: str = "softsat") -> RO.Scenario:
     """The scenario whose gradients the tuner follows: kind 'softsat' or 'tanh' replaces a
     controller's switch 'sat' by that smooth switch (same boundary layer delta; see the
     module docstring); 'none' (or a controller without a sat switch, as the baselines)
