@@ -116,7 +116,7 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 
 def test_resume_inside_the_black_box_equals_uninterrupted(tmp_path, monkeypatch):
-    cfg = tiny_cfg(blackbox_chunk=2)
+    cfg = tiny_cfg(blackbox_chunk=1)
     a = TC.run_tuning(cfg, tmp_path / "a", iters=2, progress=False)
     real = TC.atomic_write_json
 

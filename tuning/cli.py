@@ -161,8 +161,10 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     ho_init, ho_met0 = cost_ho(u0)
     ho_init = float(ho_init)
     # black box at equal budget: random search around the start, u0 + 0.7 N(0, I), the
-    # candidates evaluated `blackbox_chunk` at a time in one vmapped call (on a GPU the
-    # rollouts of a chunk run in parallel); its progress is checkpointed per chunk
+    # candidates evaluated `blackbox_chunk` at a time (> 1: in one vmapped call, so that on a
+    # GPU the rollouts of a chunk run in parallel; 1, the default: one call each, the CPU
+    # way -- under pytest, after many other compilations, jaxlib 0.10.2's CPU compiler
+    # segfaulted twice compiling the nested vmap); progress is checkpointed per chunk
     n_eval = max(1, rollouts // tc["batch"])
     keys = jax.random.split(jax.random.PRNGKey(tc["seed"] + 7), n_eval)
     noise = jax.vmap(lambda kk: jax.random.normal(kk, (p,), b.dtype))(keys)  # (n_eval, p)
@@ -171,7 +173,10 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     if bb is None or bb.get("n_eval") != n_eval:
         bb = {"n_eval": n_eval, "done": 0, "best": -1, "best_cost": init_tr}
     chunk = tc["blackbox_chunk"]
-    cost_many = jax.jit(jax.vmap(lambda uu: T.make_cost(scn, train, spec, name)(uu)[0]))
+    if chunk == 1:  # one candidate a call: the training-cost program already compiled above
+        cost_many = lambda U: jnp.stack([cost_tr(jax.tree_util.tree_map(lambda x: x[0], U))[0]])
+    else:  # candidates x batch in one vmapped call (for a GPU)
+        cost_many = jax.jit(jax.vmap(lambda uu: T.make_cost(scn, train, spec, name)(uu)[0]))
     bar = tqdm(total=n_eval, initial=bb["done"], desc="random search", disable=not progress)
     while bb["done"] < n_eval:
         lo = bb["done"]
