@@ -20,3 +20,12 @@ def case1_path():
 @pytest.fixture
 def case2_path():
     return ROOT / "configs" / "case2_tracking.toml"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _fresh_jax_caches():
+    """Drop compiled executables after each test module: under the full suite, jaxlib
+    0.10.2's CPU compiler segfaulted late in the run (after hundreds of compilations in one
+    process) while each module passes alone."""
+    yield
+    jax.clear_caches()
