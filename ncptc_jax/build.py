@@ -17,10 +17,11 @@ from . import plants as P
 from . import references as R
 from . import rollout as RO
 from . import two_link as TL
+from .config import SCHEMA, ConfigError, check_controller
 from .ppf import PPFParams
 from .sliding import NFPTSMGains, omega_bound
 
-CONTROLLERS = ("nclptc", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning")
+CONTROLLERS = SCHEMA["controller"]["name"][2]  # the config's list: one source of truth
 
 
 class Built(NamedTuple):
@@ -103,21 +104,34 @@ def theta_hat0(cfg, theta_true, m):
     scale = cfg["faults"]["theta_hat0_scale"]
     if th0 is not None and len(th0):
         if len(th0) != m:
-            from .config import ConfigError
-
             raise ConfigError("learning.theta_hat0", f"must have {m} values, got {len(th0)}")
         return np.asarray(th0)
     return scale * np.asarray(theta_true)  # 0 by default (the paper); a model-mismatch fault otherwise
 
 
+def nominal_scale(cfg, theta_true, m):
+    """(m,) positive parameter scale: |controller.theta_nominal|, or the true parameters to
+    one significant figure when it is empty; zeros become 1e-3. ConfigError if
+    theta_nominal does not have the arm's m (base) parameters (for an MJCF arm the count
+    is known only once the arm is loaded, so this is where it is checked, before any jit)."""
+    nom = cfg["controller"]["theta_nominal"]
+    if nom is not None and len(nom):
+        if len(nom) != m:
+            raise ConfigError("controller.theta_nominal", f"must have {m} values (the arm's base parameters) "
+                              f"or be empty; got {len(nom)}")
+        scale = np.asarray(nom)
+    else:
+        scale = one_sig_fig(np.abs(theta_true))
+    return np.where(np.abs(scale) > 0, np.abs(scale), 1e-3)
+
+
 def make_controller(name, cfg, arm, theta_true, dtype):
-    """(controller, gains) for one of CONTROLLERS."""
+    """(controller, gains) for one of CONTROLLERS; ConfigError for any other name."""
+    check_controller(name)
     n, m, dt = arm.n, arm.m, cfg["run"]["dt"]
     f = lambda v: jnp.asarray(v, dtype)
     cc = cfg["controller"]
-    nom = cc["theta_nominal"]
-    scale = np.asarray(nom) if nom is not None and len(nom) else one_sig_fig(np.abs(theta_true))
-    scale = np.where(np.abs(scale) > 0, np.abs(scale), 1e-3)
+    scale = nominal_scale(cfg, theta_true, m)
     Lam, tau_max = f(cc["Lambda"]), f(cc["tau_max"])
     lc = cfg["learning"]
     theta0 = f(theta_hat0(cfg, theta_true, m)) if lc["Gamma"] is not None else f(np.zeros(m))
@@ -153,8 +167,7 @@ def make_controller(name, cfg, arm, theta_true, dtype):
                               f(g["k2"]), f(k0), f(np.ones(n)), Lam, f(nc["kappa_cap"]), f(g["eps_gain"]), theta0,
                               tau_max, lg)
         return B.GCLFTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"], eigh=lc["eigh"]), gains
-    key = "slotine_li" if name == "slotine_li" else "composite_learning"
-    g = cfg[key]
+    g = cfg[name]  # slotine_li or composite_learning (the name was checked above)
     lg = lg._replace(Gamma=f(g["Gamma"] * scale**2))
     kappa = g.get("kappa", 0.0) if name == "composite_learning" else 0.0
     gains = B.SlotineLiGains(f(g["Lambda_e"]), f(g["KD"]), Lam, theta0, tau_max, f(kappa), lg)

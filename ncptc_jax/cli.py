@@ -1,7 +1,9 @@
 """Command line: `ncptc run | compare | validate | tune | bench`.
 
 Config errors print one line `config error: FIELD: message` and exit with code 2 before
-anything is compiled. Results are written atomically.
+anything is compiled (an unknown --controller / --controllers name included); config
+warnings (values without effect) print `warning: FIELD: message` on stderr. Results are
+written atomically; a diverged run still writes its metrics (`diverged`, `divergence_time`).
 """
 from __future__ import annotations
 
@@ -16,14 +18,38 @@ def _load(path):
     return load(path)
 
 
+def _check_controllers(names):
+    """The names, each checked against the config schema's controllers (ConfigError)."""
+    from .config import check_controller
+
+    return [check_controller(x) for x in names]
+
+
+def _warn(cfg, controllers=None):
+    """Print the config's warnings to stderr; return them (for metrics.json)."""
+    from .config import config_warnings
+
+    ws = config_warnings(cfg, controllers)
+    for w in ws:
+        print(f"warning: {w}", file=sys.stderr)
+    return ws
+
+
+def _fmt_list(xs):
+    return [None if x is None else round(x, 5) for x in xs]
+
+
 def cmd_validate(args):
     cfg = _load(args.config)
+    _warn(cfg)
     print(f"{args.config}: ok (n = {cfg['n']}, controller = {cfg['controller']['name']}, "
           f"{int(round(cfg['run']['horizon'] / cfg['run']['dt']))} steps)")
     return 0
 
 
 def cmd_run(args):
+    if args.controller is not None:
+        _check_controllers([args.controller])
     cfg = _load(args.config)
     from . import api
     from .figures import run_figures
@@ -31,21 +57,25 @@ def cmd_run(args):
 
     out = Path(args.out)
     name = args.controller or cfg["controller"]["name"]
+    warnings = _warn(cfg, [name])
     b, traj, wall = api.simulate(cfg, name)
     met = api.run_metrics(cfg, b, traj)
     met["controller"] = name
     met["wall_time_s"] = wall
+    met["warnings"] = warnings
     arrs = api.trajectory_arrays(b, traj)
     api.save_trajectory(out / "trajectory.npz", arrs)
     if not args.no_figures:
         run_figures(arrs, out / "figures", b.param_names, title=name)
     atomic_write_json(out / "metrics.json", met)  # written last: its presence marks a complete run
-    print(f"{name}: violations={met['ppb_violations']} min_margin={met['ppb_min_margin']} "
+    div = f" DIVERGED at t={met['divergence_time']}" if met["diverged"] else ""
+    print(f"{name}:{div} violations={met['ppb_violations']} min_margin={met['ppb_min_margin']} "
           f"param_error_final={met['param_error_final']} settle={met['settle_time']} wall={wall:.1f}s -> {out}")
     return 0
 
 
 def cmd_compare(args):
+    names = None if args.controllers is None else _check_controllers([x.strip() for x in args.controllers.split(",")])
     cfg = _load(args.config)
     from . import api
     from .compare import markdown_table
@@ -53,7 +83,8 @@ def cmd_compare(args):
     from .io import atomic_write_json, atomic_write_text
 
     out = Path(args.out)
-    names = args.controllers.split(",") if args.controllers else cfg["controller"]["compare"]
+    names = names or cfg["controller"]["compare"]
+    warnings = _warn(cfg, names)
     results, runs = {}, {}
     for name in names:
         b, traj, wall = api.simulate(cfg, name)
@@ -61,16 +92,19 @@ def cmd_compare(args):
         met["wall_time_s"] = wall
         results[name] = met
         runs[name] = api.trajectory_arrays(b, traj)
-        print(f"  {name:20s} violations={met['ppb_violations']:6d} rmse={[round(x, 5) for x in met['rmse']]} "
-              f"param_err={met['param_error_final']}")
+        div = f" DIVERGED at t={met['divergence_time']}" if met["diverged"] else ""
+        print(f"  {name:20s} violations={met['ppb_violations']:6d} rmse={_fmt_list(met['rmse'])} "
+              f"param_err={met['param_error_final']}{div}")
     comparison_figures(runs, out / "figures")
     atomic_write_text(out / "comparison.md", markdown_table(results))
-    atomic_write_json(out / "comparison.json", {"config": cfg["_path"], "controllers": results})
+    atomic_write_json(out / "comparison.json", {"config": cfg["_path"], "warnings": warnings, "controllers": results})
     print(f"-> {out}/comparison.json")
     return 0
 
 
 def cmd_tune(args):
+    if args.controller is not None:
+        _check_controllers([args.controller])
     from tuning.cli import main as tune_main
 
     return tune_main(args)

@@ -37,6 +37,18 @@ def _rng(lo=-INF, hi=INF, lo_open=False, hi_open=False):
 POS = _rng(0.0, INF, True)
 NONNEG = _rng(0.0)
 UNIT_OPEN = _rng(0.0, 1.0, True, True)
+# Upper bounds of the gains. GAIN_MAX: the feedback and adaptation gains (k, mu, Gamma, KD,
+# ...; the shipped configs use at most 100): beyond 1e6 a gain times a rate or a squared
+# error leaves float32's useful range at any dt, so a larger value is a typo, not a tuning.
+# STIFF_MAX: the gains of the implicit (backward-Euler) terms, c_eps and kappa, shipped at
+# 1e9 on purpose (README). LAM_MAX: e^(lam/2e) enters omega's bound (sliding.omega_bound):
+# lam = 100 already gives omega k ~ 1e8, and past lam ~ 480 it overflows float32.
+GAIN_MAX = 1e6
+STIFF_MAX = 1e12
+LAM_MAX = 100.0
+GAIN = _rng(0.0, GAIN_MAX, True)
+GAIN0 = _rng(0.0, GAIN_MAX)  # a gain that may be 0 (the term off)
+STIFF = _rng(0.0, STIFF_MAX, True)
 
 SCHEMA: dict[str, dict[str, tuple]] = {
     "run": {
@@ -85,45 +97,46 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "theta_nominal": ("vec", [], None),
     },
     "nclptc": {
-        "k": ("vec_n", REQUIRED, POS), "lam": ("vec_n", REQUIRED, POS), "mu": ("vec_n", REQUIRED, POS),
-        "omega": ("vec_n", 0.0, NONNEG), "omega_factor": ("float", 1.05, _rng(1.0)),
+        "k": ("vec_n", REQUIRED, GAIN), "lam": ("vec_n", REQUIRED, _rng(0.0, LAM_MAX, True)),
+        "mu": ("vec_n", REQUIRED, GAIN),
+        "omega": ("vec_n", 0.0, GAIN0), "omega_factor": ("float", 1.05, _rng(1.0, 1e3)),
         "Ts": ("vec_n", REQUIRED, POS), "delta": ("vec_n", 0.05, POS),
         "switch": ("str", "sat", ("sat", "tanh", "softsat")),
         "Tc": ("float", REQUIRED, POS), "eta": ("float", REQUIRED, UNIT_OPEN),
-        "Gamma_s": ("vec_n", 1.0, POS), "k0": ("vec_n", 100.0, NONNEG),
-        "K_r": ("vec_n", 0.0, NONNEG), "delta_r": ("vec_n", 1.0, POS),
+        "Gamma_s": ("vec_n", 1.0, GAIN), "k0": ("vec_n", 100.0, GAIN0),
+        "K_r": ("vec_n", 0.0, GAIN0), "delta_r": ("vec_n", 1.0, POS),
         "kappa_cap": ("float", 0.5, _rng(0.0, 2.0, True)),
     },
     "learning": {
-        "Gamma": ("float", REQUIRED, POS),
+        "Gamma": ("float", REQUIRED, GAIN),
         "Gamma_scaling": ("str", "nominal_squared", ("nominal_squared", "identity")),
-        "a": ("float", 20.0, POS), "t_d": ("float", 1.2, POS), "blocks": ("int", 12, _rng(1, 1000)),
+        "a": ("float", 20.0, GAIN), "t_d": ("float", 1.2, POS), "blocks": ("int", 12, _rng(1, 1000)),
         "T_e": ("float", REQUIRED, NONNEG), "freeze": ("str", "fixed", ("fixed", "best")),
         "sigma": ("float", 0.06, POS), "step": ("str", "implicit", ("implicit", "explicit")),
-        "eps_gain": ("float", 1.0, POS), "v_floor": ("float", 1e-12, POS),
+        "eps_gain": ("float", 1.0, STIFF), "v_floor": ("float", 1e-12, POS),
         "theta_hat0": ("vec", [], None), "box": ("float", 10.0, POS),
         "lower": ("str", "zero", ("zero", "symmetric")), "learn": ("bool", True, None),
         "monitor": ("bool", True, None), "eigh": ("str", "lapack", ("lapack", "jacobi")),
     },
     "ftsmc": {
-        "p": ("float", 0.7, UNIT_OPEN), "r": ("float", 2.3, _rng(1.0, INF, True)), "k": ("float", 3.0, POS),
+        "p": ("float", 0.7, UNIT_OPEN), "r": ("float", 2.3, _rng(1.0, INF, True)), "k": ("float", 3.0, GAIN),
         "delta": ("float", 0.03, POS), "sigma": ("float", 2.5, _rng(1.0, INF, True)),
-        "Ka": ("vec_n", 3.0, POS), "Kb": ("vec_n", 2.0, POS), "Kc": ("vec_n", 6.0, POS),
+        "Ka": ("vec_n", 3.0, GAIN), "Kb": ("vec_n", 2.0, GAIN), "Kc": ("vec_n", 6.0, GAIN),
     },
     "ftsmppc": {
-        "r": ("float", 2.8, _rng(1.0, INF, True)), "p": ("float", 0.9, UNIT_OPEN), "k": ("float", 3.0, POS),
+        "r": ("float", 2.8, _rng(1.0, INF, True)), "p": ("float", 0.9, UNIT_OPEN), "k": ("float", 3.0, GAIN),
         "sigma": ("float", 3.2, _rng(1.0, INF, True)), "delta": ("float", 0.02, POS),
-        "K0": ("vec_n", 3.0, POS), "K1": ("vec_n", 0.003, POS), "K2": ("vec_n", 0.2, POS),
+        "K0": ("vec_n", 3.0, GAIN), "K1": ("vec_n", 0.003, GAIN), "K2": ("vec_n", 0.2, GAIN),
     },
     "gclftc": {
         "p": ("float", 0.7, UNIT_OPEN), "r": ("float", 2.3, _rng(1.0, INF, True)),
-        "Ka": ("vec_n", 3.0, POS), "Kb": ("vec_n", 2.0, POS), "k1": ("float", 5.0, POS), "k2": ("float", 5.0, POS),
-        "eps_gain": ("float", 1e9, POS),
+        "Ka": ("vec_n", 3.0, GAIN), "Kb": ("vec_n", 2.0, GAIN), "k1": ("float", 5.0, GAIN), "k2": ("float", 5.0, GAIN),
+        "eps_gain": ("float", 1e9, STIFF),
     },
-    "slotine_li": {"Lambda_e": ("vec_n", 10.0, POS), "KD": ("vec_n", 100.0, POS), "Gamma": ("float", 0.8, POS)},
+    "slotine_li": {"Lambda_e": ("vec_n", 10.0, GAIN), "KD": ("vec_n", 100.0, GAIN), "Gamma": ("float", 0.8, GAIN)},
     "composite_learning": {
-        "Lambda_e": ("vec_n", 10.0, POS), "KD": ("vec_n", 100.0, POS), "Gamma": ("float", 0.8, POS),
-        "kappa": ("float", 1e9, POS),
+        "Lambda_e": ("vec_n", 10.0, GAIN), "KD": ("vec_n", 100.0, GAIN), "Gamma": ("float", 0.8, GAIN),
+        "kappa": ("float", 1e9, STIFF),
     },
     "tuning": {
         "iters": ("int", 30, _rng(1, 100_000)), "batch": ("int", 8, _rng(1, 1 << 20)),
@@ -143,6 +156,10 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "theta_hat0_scale": ("float", 0.0, NONNEG),
     },
 }
+
+# The only fields where inf is a value (no torque limit, the payload never changes); every
+# other number must be finite, and nan is never accepted.
+INF_OK = {"controller.tau_max", "tuning.tau_max", "faults.plant_tau_max", "faults.payload_time"}
 
 OPTIONAL_SECTIONS = {"tuning", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning", "faults", "nclptc", "learning"}
 
@@ -168,11 +185,24 @@ def _is_num(v):
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _check_finite(field, v):
+    """nan is never a value; inf only in the INF_OK fields (TOML writes both as floats)."""
+    x = float(v)
+    if math.isnan(x) or (math.isinf(x) and field.split("[")[0] not in INF_OK):
+        raise ConfigError(field, f"{x!r} is not a finite number")
+
+
+def _check_all_finite(field, a):
+    for idx in np.ndindex(a.shape):
+        _check_finite(field + "".join(f"[{i}]" for i in idx), a[idx])
+
+
 def _coerce(field, kind, v, c, n):
     if kind == "float":
         if not _is_num(v):
             raise ConfigError(field, f"expected a number, got {type(v).__name__} {v!r}")
         v = float(v)
+        _check_finite(field, v)
         _check_number(field, v, c)
         return v
     if kind == "int":
@@ -197,18 +227,23 @@ def _coerce(field, kind, v, c, n):
         if len(v) != n:
             raise ConfigError(field, f"expected {n} values (one per joint), got {len(v)}")
         for i, x in enumerate(v):
+            _check_finite(f"{field}[{i}]", x)
             _check_number(f"{field}[{i}]", float(x), c)
         return np.asarray(v, dtype=np.float64)
     if kind == "vec":
         if not isinstance(v, list) or not all(_is_num(x) for x in v):
             raise ConfigError(field, f"expected a list of numbers, got {v!r}")
-        return np.asarray(v, dtype=np.float64)
+        a = np.asarray(v, dtype=np.float64)
+        _check_all_finite(field, a)
+        return a
     if kind == "mat":
         if not isinstance(v, list) or not all(isinstance(r, list) and all(_is_num(x) for x in r) for r in v):
             raise ConfigError(field, f"expected a list of lists of numbers, got {v!r}")
         if v and len({len(r) for r in v}) != 1:
             raise ConfigError(field, "rows must all have the same length")
-        return np.asarray(v, dtype=np.float64)
+        a = np.asarray(v, dtype=np.float64)
+        _check_all_finite(field, a)
+        return a
     return v
 
 
@@ -342,14 +377,61 @@ def _check_relations(c: dict) -> None:
             iota = g["lam"][i] / (1.0 + g["mu"][i])
             if not iota > 1.0:
                 raise ConfigError(f"nclptc.lam[{i}]", f"must satisfy lam > 1 + mu = {1 + g['mu'][i]:g} (iota = lam/(1+mu) > 1); got {g['lam'][i]:g}")
-            bound = 1.0 / (g["k"][i] * (iota - 1.0)) + math.exp(g["lam"][i] / (2 * math.e)) / g["k"][i]
+            den = g["k"][i] * (iota - 1.0)
+            bound = (1.0 / den if den > 0 else INF) + math.exp(g["lam"][i] / (2 * math.e)) / g["k"][i]
+            if not math.isfinite(g["omega_factor"] * bound):
+                raise ConfigError(f"nclptc.k[{i}]", f"omega's bound 1/(k(iota-1)) + e^(lam/2e)/k is not finite "
+                                  f"(k = {g['k'][i]:g}, iota - 1 = {iota - 1:g})")
             if g["omega"][i] != 0.0 and g["omega"][i] < bound:
                 raise ConfigError(f"nclptc.omega[{i}]", f"must be >= 1/(k(iota-1)) + e^(lam/2e)/k = {bound:.6g} (or 0 for omega_factor x bound); got {g['omega'][i]:g}")
-    th0 = c["learning"]["theta_hat0"]
-    if th0 is not None and len(th0) and c["arm"]["kind"] == "two_link" and len(th0) != 7:
-        raise ConfigError("learning.theta_hat0", f"must have 7 values (the 2-link parameters) or be empty for zeros; got {len(th0)}")
+    if c["arm"]["kind"] == "two_link":  # an MJCF arm's parameter count is checked in build (it loads the arm)
+        from .two_link import PARAM_NAMES
+
+        m = len(PARAM_NAMES)
+        for field, what in (("learning.theta_hat0", "zeros"), ("controller.theta_nominal", "the true parameters' orders of magnitude")):
+            sec, key = field.split(".")
+            v = c[sec][key]
+            if v is not None and len(v) and len(v) != m:
+                raise ConfigError(field, f"must have {m} values (the 2-link parameters {', '.join(PARAM_NAMES)}) "
+                                  f"or be empty for {what}; got {len(v)}")
     if c["plant"]["kind"] == "mjx" and c["faults"]["payload_time"] != INF:
         raise ConfigError("faults.payload_time", "payload changes are supported on the closed-form plant only")
+
+
+def check_controller(name, field: str = "controller") -> str:
+    """`name` if it is a controller (SCHEMA's controller.name choices), else ConfigError.
+    For the command line's --controller / --controllers, before anything is built."""
+    allowed = list(SCHEMA["controller"]["name"][2])
+    if name not in allowed:
+        raise ConfigError(field, f"unknown controller {name!r}; allowed: {allowed}")
+    return name
+
+
+def config_warnings(cfg: dict, controllers=None) -> list[str]:
+    """Warnings for a validated config: values that are allowed but have no effect.
+
+    controllers: the controllers that will run (default controller.name and
+    controller.compare). Each warning is one line `FIELD: why`; the command line prints
+    them to stderr and `ncptc run` records them in metrics.json under `warnings`. Checks
+    of a value given explicitly (omega_factor) read cfg["_raw"], set by :func:`load`.
+    """
+    cc = cfg["controller"]
+    if controllers is None:
+        controllers = [cc["name"], *(cc["compare"] or [])]
+    out = []
+    g = cfg["nclptc"]
+    raw_nc = (cfg.get("_raw") or {}).get("nclptc", {})
+    if "nclptc" in controllers and g["k"] is not None:
+        auto = [i for i in range(cfg["n"]) if g["omega"][i] == 0.0]
+        if auto:
+            out.append(f"nclptc.k: no effect on joint(s) {auto}, where nclptc.omega = 0 (automatic omega = "
+                       f"omega_factor x (1/(k(iota-1)) + e^(lam/2e)/k)): the gain omega k / Ts of phi (eq. 28) "
+                       f"is then omega_factor x (1/(iota-1) + e^(lam/2e)) / Ts whatever k is; give nclptc.omega "
+                       f"to make k count")
+        if not auto and "omega_factor" in raw_nc:
+            out.append("nclptc.omega_factor: no effect, nclptc.omega is given for every joint "
+                       "(omega_factor scales the automatic omega only)")
+    return out
 
 
 def _merge(base: dict, over: dict) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io as _io
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -41,8 +42,26 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
+def jsonable(o):
+    """`o` with every non-finite float (Python or numpy scalar, array entry) as None, so
+    that the JSON written is strict (no NaN/Infinity tokens) and a diverged run's numbers
+    never stop its results from being written. Tuples become lists; other leaves unchanged."""
+    if isinstance(o, dict):
+        return {k: jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return jsonable(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
 def atomic_write_json(path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default, allow_nan=False) + "\n")
+    """Strict JSON, atomically; non-finite floats are written as null (see jsonable)."""
+    atomic_write_text(path, json.dumps(jsonable(obj), indent=2, default=_json_default, allow_nan=False) + "\n")
 
 
 def atomic_savez(path, **arrays) -> None:

@@ -89,6 +89,7 @@ class Metrics(NamedTuple):
     tau_tv: jax.Array  # (n,) total variation of tau
     ie_time: jax.Array  # first IE time (inf if never)
     nonfinite: jax.Array  # int32 steps with a non-finite value
+    first_nonfinite: jax.Array  # time of the first step with a non-finite q, qd or tau (inf if none)
 
 
 class Trajectory(NamedTuple):
@@ -167,6 +168,7 @@ def _step(scn: Scenario, p: RolloutParams, c: _Carry):
         tau_tv=m.tau_tv + jnp.where(c.k > 0, jnp.abs(tau_safe - c.tau_prev), 0.0),
         ie_time=info.ie_time,
         nonfinite=m.nonfinite + (~finite).astype(jnp.int32),
+        first_nonfinite=jnp.where(~finite & jnp.isinf(m.first_nonfinite), c.t, m.first_nonfinite),
     )
     rec = Record(c.t, q, qd, q_d, qd_d, tau_app, info.theta_hat, c.d_lo * tr.chi, c.d_hi * tr.chi,
                  info.lambda_min)
@@ -182,7 +184,7 @@ def init_carry(scn: Scenario, p: RolloutParams) -> _Carry:
     d_lo, d_hi = _ppf.bounds_from_initial_error(p.ppf, p.q0 - q_d0)
     z = jnp.zeros((n,), dtype)
     met = Metrics(jnp.int32(0), jnp.asarray(jnp.inf, dtype), jnp.asarray(jnp.inf, dtype), z, z, z, z, z,
-                  jnp.asarray(jnp.inf, dtype), jnp.int32(0))
+                  jnp.asarray(jnp.inf, dtype), jnp.int32(0), jnp.asarray(jnp.inf, dtype))
     return _Carry(
         t0, jnp.int32(0), scn.plant.init(p.plant_params, p.q0, p.qd0),
         scn.controller.init(p.gains, t0, p.q0, p.qd0, p.ref), d_lo, d_hi, z,

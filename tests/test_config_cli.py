@@ -83,6 +83,7 @@ def test_cli_run_writes_outputs(tmp_path):
                 "Tf_bound", "ie_time", "tau_peak", "tau_tv"]:
         assert key in m
     assert m["ppb_violations"] == 0
+    assert m["diverged"] is False and m["divergence_time"] is None and isinstance(m["warnings"], list)
     for f in ["errors.png", "parameters.png", "theta_norm.png", "torques.png"]:
         assert (tmp_path / "r" / "figures" / f).stat().st_size > 1000
 

@@ -219,10 +219,7 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
 def main(args):
     cfg = C.load(args.config)
     if getattr(args, "controller", None):
-        allowed = C.SCHEMA["controller"]["name"][2]
-        if args.controller not in allowed:
-            raise C.ConfigError("--controller", f"must be one of {list(allowed)}, got {args.controller!r}")
-        cfg["controller"]["name"] = args.controller
+        cfg["controller"]["name"] = C.check_controller(args.controller)
     res = run_tuning(cfg, Path(args.out), resume=args.resume, iters=args.iters)
     print(f"train {res['train_initial_cost']} -> {res['train_final_cost']}; held-out "
           f"{res['heldout_initial_cost']} -> {res['heldout_final_cost']} "
