@@ -1,26 +1,33 @@
 """Any serial (or tree) arm of hinge and slide joints from MJCF, with its regressor derived
 automatically and exactly.
 
-The dynamics are written as a Lagrangian *linear in the parameters*: per body the 10
-standard inertial parameters pi_b = [m, m c (3), I_o (6: xx, xy, xz, yy, yz, zz)] in the
-body frame about the body origin, per degree of freedom the armature and the viscous
-damping. With v, w the body-frame linear (origin) and angular velocities,
+Parameters: per body the 10 standard inertial parameters pi_b = [m, m c (3), I_o (6: xx,
+xy, xz, yy, yz, zz)] in the body frame about the body origin, then per degree of freedom
+the armature and the viscous damping (theta_full, MuJoCo's own numbers).
+
+Dynamics (`full_regressor`, `split_regressor`, `mass_matrix`, `bias`): the recursions over
+the kinematic tree in spatial algebra of `spatial.py` (body regressor of Atkeson, An &
+Hollerbach 1986 propagated to the joints as in Pinocchio's computeJointTorqueRegressor;
+Christoffel-consistent Coriolis factorisation of Echeandia & Wensing 2021), in MuJoCo's
+conventions, so with v = qd the regressor times theta equals `mj_inverse`'s qfrc_inverse.
+
+Test oracle (the first implementation, kept to check the recursions for v != qd, where
+MuJoCo has no counterpart): a Lagrangian linear in the parameters, with v, w the
+body-frame linear (origin) and angular velocities,
 
     T = sum_b 1/2 m |v|^2 + v . (w x h) + 1/2 w^T I_o w  +  sum_j 1/2 a_j qd_j^2,
     V = -sum_b g . (m o_b + R_b h),                         h = m c,
 
 so that p(q, x) = dT/dqd (q, x) = H(q) x, g(q) = dV/dq, and with the Christoffel form of C
 
-    (C(q, qd) v)_i = 1/2 [ (H_dot v)_i + ((sum_j v_j dH/dq_j) qd)_i - d/dq_i (v^T H qd) ],
+    (C(q, qd) v)_i = 1/2 [ (H_dot v)_i + ((sum_j v_j dH/dq_j) qd)_i - d/dq_i (v^T H qd) ];
 
-the inverse dynamics tau(pi) = H a + C(q, qd) v + D qd + g is linear in pi. Writing
-T = pi . k(q, qd) and V = pi . u(q) with kinematic feature vectors k, u, the regressor is
-the same Euler-Lagrange expression applied to the features (`full_regressor`): exact, and
-built from n-dimensional Jacobians only. Everything is in MuJoCo's conventions, so with
-v = qd it equals `mj_inverse`'s qfrc_inverse (tested).
+`lagrangian_full_regressor` applies the Euler-Lagrange expression to the kinetic and
+potential feature vectors (T = pi . k, V = pi . u).
 
-Base parameters: Y stacked over random states, column-pivoted QR (scipy), rank at
-`rtol * |R_00|`; Y theta = Y_base theta_base exactly.
+Base parameters: Y stacked over random states (one vmapped call); the first independent
+columns in parameter order (unpivoted QR, |R_jj| > rtol max |R_jj|), the others regrouped
+onto them; Y theta = Y_base theta_base exactly.
 """
 from __future__ import annotations
 
@@ -32,6 +39,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from . import spatial as SP
 
 MODELS = Path(__file__).resolve().parent / "models"
 
@@ -80,6 +89,7 @@ class MJCFArm:
     theta_base: np.ndarray
     param_names_full: tuple
     qpos0: np.ndarray
+    tree: SP.Tree
 
     @property
     def m(self) -> int:
@@ -144,8 +154,9 @@ class MJCFArm:
         feats.append(jnp.zeros(2 * self.n, q.dtype))
         return jnp.concatenate(feats)
 
-    def full_regressor(self, q, qd, v, a):
-        """(n, m_full) Y with Y pi = H a + C(q, qd) v + D qd + g (Christoffel C), exact.
+    def lagrangian_full_regressor(self, q, qd, v, a):
+        """Test oracle (the first implementation, kept to check `full_regressor`):
+        (n, m_full) Y with Y pi = H a + C(q, qd) v + D qd + g (Christoffel C), exact.
 
         With P(q, x) = d k / d qd at qd = x, (m_full, n) (linear in x: pi . P(q, x) = H(q) x),
         Y^T = P(q, a) + 1/2 [ dP(., v)/dq . qd + dP(., qd)/dq . v - d/dq (P(q, qd) v) ] + du/dq + D part.
@@ -163,8 +174,8 @@ class MJCFArm:
         Yt = Yt.at[10 * nb:].add(damp)
         return Yt.T
 
-    def split_regressor(self, q, qd):
-        """(Y1, Y2) of the acceleration-free filter (spec §6) straight from the features:
+    def lagrangian_split_regressor(self, q, qd):
+        """Test oracle: (Y1, Y2) over the base parameters from the energy features:
         Y1^T = P(q, qd) (Y1 pi = H qd) and Y2^T = -dk/dq + du/dq + D part
         (Y2 pi = -C^T qd + D qd + g = -dT/dq + dV/dq + D qd)."""
         Y1t = jax.jacfwd(lambda xx: self._features_T(q, xx))(qd)
@@ -175,6 +186,35 @@ class MJCFArm:
         idx = np.asarray(self.base_idx)
         return Y1t.T[:, idx], Y2t.T[:, idx]
 
+    # -------------------------------------------------------------- recursive (spatial.py)
+    def _expand(self, theta_base):
+        """Full-length parameters that reproduce every torque of theta_base: theta_base on the
+        independent columns, 0 on the dependent ones (Y_full[:, dep] = Y_full[:, idx] K)."""
+        z = jnp.zeros((self.m_full,), theta_base.dtype)
+        return z.at[np.asarray(self.base_idx)].set(theta_base)
+
+    def full_regressor(self, q, qd, v, a):
+        """(n, m_full) Y with Y pi = H a + C(q, qd) v + D qd + g (Christoffel C), exact;
+        recursive spatial algebra (spatial.regressors)."""
+        return SP.regressors(self.tree, q, qd, v, a, split=False)[0]
+
+    def full_split_regressor(self, q, qd):
+        """(Y1, Y2) over all parameters: Y1 pi = H qd, Y2 pi = -C^T qd + D qd + g."""
+        _, Y1, Y2 = SP.regressors(self.tree, q, qd, qd, jnp.zeros_like(q))
+        return Y1, Y2
+
+    def split_regressor(self, q, qd):
+        """(Y1, Y2) (n, r) of the acceleration-free filter (paper eqs. 20-22) over the base
+        parameters: Y1 theta = H qd, Y2 theta = -C^T qd + D qd + g."""
+        Y1, Y2 = self.full_split_regressor(q, qd)
+        idx = np.asarray(self.base_idx)
+        return Y1[:, idx], Y2[:, idx]
+
+    def regressors(self, q, qd, v, a):
+        """(Y, Y1, Y2) (n, r) over the base parameters in one pass (shared kinematics)."""
+        idx = np.asarray(self.base_idx)
+        return tuple(x[:, idx] for x in SP.regressors(self.tree, q, qd, v, a))
+
     def inverse_dynamics(self, pi, q, qd, v, a):
         """H(q) a + C(q, qd) v + D qd + g(q), (n,)."""
         return self.full_regressor(q, qd, v, a) @ pi
@@ -184,12 +224,12 @@ class MJCFArm:
         return self.full_regressor(q, qd, v, a)[:, np.asarray(self.base_idx)]
 
     def mass_matrix(self, theta_base, q):
-        z = jnp.zeros_like(q)
-        f = lambda a: self.regressor(q, z, z, a) @ theta_base
-        return jax.jacfwd(f)(z)
+        """H(q) (n, n) at base parameters theta_base (r,) (spatial.mass_matrix)."""
+        return SP.mass_matrix(self.tree, self._expand(theta_base), q)
 
     def bias(self, theta_base, q, qd):
-        return self.regressor(q, qd, qd, jnp.zeros_like(q)) @ theta_base
+        """C(q, qd) qd + D qd + g(q) (n,) at base parameters theta_base (RNEA)."""
+        return SP.bias(self.tree, self._expand(theta_base), q, qd)
 
 
 def _model_from(source):
@@ -219,22 +259,27 @@ def inertial_params(m: mujoco.MjModel) -> np.ndarray:
 
 
 def base_parameters(full_regressor, m_full, n, rng, samples=60, rtol=1e-8):
-    """(idx, map) from column-pivoted QR of the regressor stacked over random states."""
+    """(idx, map) of the base parameters from the regressor stacked over `samples` random
+    states (one vmapped, compiled call).
+
+    The base set is the first independent columns in the order of theta_full (a column is
+    kept when |R_jj| of the unpivoted QR exceeds rtol max|R_jj|), and each dependent column
+    is regrouped onto them by least squares: W[:, dep] = W[:, idx] K. Unlike column
+    pivoting, whose choice among columns of equal norm turns on rounding (two exact
+    implementations of the same regressor chose different sets), this choice is fixed by
+    the parameter order; the gap is wide (|R_jj| about 1e-14 against 10 on the shipped arms).
+    """
     import scipy.linalg
 
-    rows = []
-    f = jax.jit(full_regressor)
-    for _ in range(samples):
-        q, qd, v, a = (jnp.asarray(rng.uniform(-np.pi, np.pi, n)) for _ in range(4))
-        rows.append(np.asarray(f(q, qd, v, a)))
-    W = np.concatenate(rows, 0)
-    Q, R, P = scipy.linalg.qr(W, mode="economic", pivoting=True)
+    X = jnp.asarray(rng.uniform(-np.pi, np.pi, (4, samples, n)))
+    W = np.asarray(jax.jit(jax.vmap(full_regressor))(*X)).reshape(samples * n, m_full)
+    R = scipy.linalg.qr(W, mode="r")[0]
     d = np.abs(np.diag(R))
-    r = int(np.sum(d > rtol * d[0]))
-    idx = P[:r]
-    dep = P[r:]
-    # W[:, dep] = W[:, idx] K  with K = R1^-1 R2
-    K = np.linalg.solve(R[:r, :r], R[:r, r:]) if len(dep) else np.zeros((r, 0))
+    keep = d > rtol * d.max()
+    idx = np.where(keep)[0]
+    dep = np.where(~keep)[0]
+    r = len(idx)
+    K = np.linalg.lstsq(W[:, idx], W[:, dep], rcond=None)[0] if len(dep) else np.zeros((r, 0))
     M = np.zeros((r, m_full))
     M[np.arange(r), idx] = 1.0
     M[:, dep] = K
@@ -279,10 +324,12 @@ def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
         bn = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}"
         names += [f"{bn}.{k}" for k in ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz")]
     names += [f"armature{j}" for j in range(n)] + [f"damping{j}" for j in range(n)]
+    tree = SP.Tree.make([p - 1 for p in parent], bpos, brot,
+                        [{None: 0, "hinge": 1, "slide": 2}[t] for t in jtype], jdof, jaxis, jpos, m.opt.gravity)
     proto = MJCFArm(xml, name, n, tuple(parent), np.array(bpos), np.array(brot), tuple(jdof), tuple(jtype),
                     np.array(jaxis), np.array(jpos), np.array(m.opt.gravity), theta_full,
                     np.arange(len(theta_full)), np.eye(len(theta_full)), theta_full, tuple(names),
-                    np.array(m.qpos0))
+                    np.array(m.qpos0), tree)
     with jax.enable_x64(True):  # rank decisions in float64 whatever the run's dtype
         idx, M = base_parameters(proto.full_regressor, len(theta_full), n, np.random.default_rng(0), rtol=rtol)
     return dataclasses.replace(proto, base_idx=idx, base_map=M, theta_base=M @ theta_full)

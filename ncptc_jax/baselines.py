@@ -58,13 +58,14 @@ def _jvp_ref(fn, t, q, qd):
     return jax.jvp(fn, (t, q), (jnp.ones_like(t), qd), has_aux=True)
 
 
-def _implicit_data_step(Gamma, theta_b, Theta_bar, N_bar, c, quadratic: bool, eigh: str = "lapack"):
+def _implicit_data_step(ctrl, Gamma, theta_b, exc, c, quadratic: bool):
     """Proximal step of the data term of a composite law (see learning.composite_update):
     quadratic=True for a Theta^T Gamma eps term, False for a linear eps term
-    (z' = kappa (G^1/2 N - S z) in z = G^-1/2 theta)."""
-    rg = jnp.sqrt(Gamma)
-    S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
-    return rg * L.spectral_step(S, c, theta_b / rg, rg * N_bar, quadratic, eigh)
+    (z' = kappa (G^1/2 N - S z) in z = G^-1/2 theta). With refresh='block' it reuses the
+    eigendecomposition kept in the excitation state (no eigensolve per step)."""
+    cache = (exc.U, exc.s) if ctrl.refresh == "block" else None
+    return L.implicit_data_step(Gamma, exc.Theta_bar, c, theta_b / jnp.sqrt(Gamma), exc.N_bar, quadratic,
+                                ctrl.eigh, cache)
 
 
 # ----------------------------------------------------------------------------- learning core
@@ -94,7 +95,8 @@ def _cl_data(ctrl, lg, st: CLState, t, q, qd):
     Y1, Y2 = L.split_regressor(ctrl.arm, q, qd)
     filt = L.filter_advance(lg.a, ctrl.dt, st.filt, Y1, Y2)
     Wf = L.filtered_regressor(lg.a, filt, Y1)
-    exc = L.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True)
+    exc = L.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True,
+                            refresh=ctrl.refresh, step_eigh=ctrl.eigh)
     return filt, exc
 
 
@@ -218,6 +220,7 @@ class GCLFTC(_CompositeData):
     blocks: int = 12
     freeze: str = "fixed"
     eigh: str = "lapack"
+    refresh: str = "step"
     name: str = "gclftc"
     learns: bool = True
 
@@ -235,7 +238,7 @@ class GCLFTC(_CompositeData):
         V = 0.5 * jnp.sum(eps**2 / g.learn.Gamma)
         c = self.dt * g.eps_gain * (g.k1 + g.k2 * V)
         b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
-        theta = L.project(g.learn, _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, c, True, self.eigh))
+        theta = L.project(g.learn, _implicit_data_step(self, g.learn.Gamma, b, exc, c, True))
         Vs = 0.5 * s**2 / g.Gamma_s
         kap = jnp.minimum(g.k1 + g.k2 * Vs, g.kappa_cap / self.dt) + g.k0
         tau = jnp.clip(Y @ theta - kap * g.Lambda * s, -g.tau_max, g.tau_max)
@@ -265,6 +268,7 @@ class SlotineLi(_CompositeData):
     blocks: int = 12
     freeze: str = "fixed"
     eigh: str = "lapack"
+    refresh: str = "step"
     name: str = "slotine_li"
     learns: bool = True
 
@@ -280,8 +284,7 @@ class SlotineLi(_CompositeData):
         b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
         if self.composite:
             filt, exc = _cl_data(self, g.learn, st, t, q, qd)
-            theta = _implicit_data_step(g.learn.Gamma, b, exc.Theta_bar, exc.N_bar, self.dt * g.kappa, False,
-                                            self.eigh)
+            theta = _implicit_data_step(self, g.learn.Gamma, b, exc, self.dt * g.kappa, False)
         else:
             filt, exc = st.filt, st.exc
             theta = b

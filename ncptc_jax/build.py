@@ -146,7 +146,7 @@ def make_controller(name, cfg, arm, theta_true, dtype):
                                learning_gains(cfg, scale, dtype, m))
         ctrl = NC.NCLPTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], switch=g["switch"], learning_step=lc["step"],
                          freeze=lc["freeze"], learn=lc["learn"], monitor=lc["monitor"],
-                         eigh=lc["eigh"])
+                         eigh=lc["eigh"], refresh=lc["refresh"])
         return ctrl, gains
     if name == "ftsmc":
         g = cfg["ftsmc"]
@@ -166,13 +166,15 @@ def make_controller(name, cfg, arm, theta_true, dtype):
         gains = B.GCLFTCGains(f(g["p"]), f(g["r"]), f(cfg["ftsmc"]["delta"]), f(g["Ka"]), f(g["Kb"]), f(g["k1"]),
                               f(g["k2"]), f(k0), f(np.ones(n)), Lam, f(nc["kappa_cap"]), f(g["eps_gain"]), theta0,
                               tau_max, lg)
-        return B.GCLFTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"], eigh=lc["eigh"]), gains
+        return B.GCLFTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"], eigh=lc["eigh"],
+                        refresh=lc["refresh"]), gains
     g = cfg[name]  # slotine_li or composite_learning (the name was checked above)
     lg = lg._replace(Gamma=f(g["Gamma"] * scale**2))
     kappa = g.get("kappa", 0.0) if name == "composite_learning" else 0.0
     gains = B.SlotineLiGains(f(g["Lambda_e"]), f(g["KD"]), Lam, theta0, tau_max, f(kappa), lg)
     ctrl = B.SlotineLi(arm, dt, composite=(name == "composite_learning"), t_d=lc["t_d"], blocks=lc["blocks"],
-                       freeze=lc["freeze"], name=name, eigh=lc["eigh"])
+                       freeze=lc["freeze"], name=name, eigh=lc["eigh"],
+                       refresh=lc["refresh"])
     return ctrl, gains
 
 

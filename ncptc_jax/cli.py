@@ -1,4 +1,4 @@
-"""Command line: `ncptc run | compare | validate | tune | bench`.
+"""Command line: `ncptc run | compare | validate | realtime | tune | bench`.
 
 Config errors print one line `config error: FIELD: message` and exit with code 2 before
 anything is compiled (an unknown --controller / --controllers name included); config
@@ -102,6 +102,50 @@ def cmd_compare(args):
     return 0
 
 
+def cmd_realtime(args):
+    """A wall-clock loop at the config's control period with MuJoCo's C engine as the robot
+    (realtime.run_loop): latency.json, metrics.json, trajectory.npz, figures/latency.png."""
+    import os
+    import platform
+
+    if args.controller is not None:
+        _check_controllers([args.controller])
+    cfg = _load(args.config)
+    if "jax" not in sys.modules and "XLA_FLAGS" not in os.environ:
+        from .realtime import single_thread_cpu_flags
+
+        os.environ["XLA_FLAGS"] = single_thread_cpu_flags()
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_cpu_enable_async_dispatch", False)  # run each step on the calling thread
+    from . import realtime as RT
+    from .figures import latency_figure
+    from .io import atomic_savez, atomic_write_json
+
+    out = Path(args.out)
+    name = args.controller or cfg["controller"]["name"]
+    warnings = _warn(cfg, [name])
+    rt = RT.RealTimeController(cfg, name).configure()
+    rec = RT.run_loop(rt, args.seconds, paced=not args.unpaced)
+    st = rt.stats()
+    dev = jax.devices()[0]
+    lat = {**st, "controller": name, "config": cfg["_path"], "paced": not args.unpaced, "compile_s": rt.compile_s,
+           "device": f"{dev.platform}: {dev.device_kind}", "host": platform.processor() or platform.machine(),
+           "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+           "late_start_p99_us": float(np.percentile(rec["late_us"], 99)) if not args.unpaced else None}
+    met, _ = RT.loop_metrics(rt, rec)
+    met.update(controller=name, warnings=warnings, plant="mujoco C mj_step (realtime loop)")
+    atomic_savez(out / "trajectory.npz", **{k: v for k, v in rec.items()}, latency_us=rt.latencies_us())
+    latency_figure(rt.latencies_us(), rt.dt * 1e6, out / "figures" / "latency.png",
+                   title=f"{name}, {cfg['_path']}, {'paced' if not args.unpaced else 'unpaced'}")
+    atomic_write_json(out / "latency.json", lat)
+    atomic_write_json(out / "metrics.json", met)  # written last
+    print(f"{name}: {st['steps']} steps, misses {st['misses']}, p50 {st['p50_us']:.0f} us, p99 {st['p99_us']:.0f} us, "
+          f"p99.9 {st['p999_us']:.0f} us, max {st['max_us']:.0f} us; violations {met['ppb_violations']} -> {out}")
+    return 0
+
+
 def cmd_tune(args):
     if args.controller is not None:
         _check_controllers([args.controller])
@@ -133,6 +177,13 @@ def main(argv=None):
     p = sub.add_parser("validate", help="check a config without running it")
     p.add_argument("config")
     p.set_defaults(fn=cmd_validate)
+    p = sub.add_parser("realtime", help="run a controller in a wall-clock loop against MuJoCo's C engine")
+    p.add_argument("config")
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--out", default="out/realtime")
+    p.add_argument("--controller", default=None)
+    p.add_argument("--unpaced", action="store_true", help="as fast as possible (no wall-clock pacing)")
+    p.set_defaults(fn=cmd_realtime)
     p = sub.add_parser("tune", help="tune gains by gradients through batched rollouts")
     p.add_argument("config")
     p.add_argument("--out", default="out/tune")

@@ -117,6 +117,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "theta_hat0": ("vec", [], None), "box": ("float", 10.0, POS),
         "lower": ("str", "zero", ("zero", "symmetric")), "learn": ("bool", True, None),
         "monitor": ("bool", True, None), "eigh": ("str", "lapack", ("lapack", "jacobi")),
+        "refresh": ("str", "step", ("step", "block")),
     },
     "ftsmc": {
         "p": ("float", 0.7, UNIT_OPEN), "r": ("float", 2.3, _rng(1.0, INF, True)), "k": ("float", 3.0, GAIN),
@@ -155,13 +156,21 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "payload_scale": ("float", 1.0, POS), "delay_steps": ("int", 0, _rng(0, 100)),
         "theta_hat0_scale": ("float", 0.0, NONNEG),
     },
+    # the torque path of the real-time wrapper (realtime.py; ncptc realtime)
+    "realtime": {
+        "tau_max": ("vec_n", INF, POS),       # saturation [N m]; inf: controller.tau_max
+        "rate_max": ("float", INF, POS),      # torque-rate limit [N m/s]; inf: off
+        "max_bad_steps": ("int", 20, _rng(1, 1_000_000)),  # consecutive non-finite steps before a fault
+        "deadline": ("float", 0.0, _rng(0.0, 1.0)),  # [s]; 0: the control period
+    },
 }
 
 # The only fields where inf is a value (no torque limit, the payload never changes); every
 # other number must be finite, and nan is never accepted.
-INF_OK = {"controller.tau_max", "tuning.tau_max", "faults.plant_tau_max", "faults.payload_time"}
+INF_OK = {"controller.tau_max", "tuning.tau_max", "faults.plant_tau_max", "faults.payload_time",
+          "realtime.tau_max", "realtime.rate_max"}
 
-OPTIONAL_SECTIONS = {"tuning", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning", "faults", "nclptc", "learning"}
+OPTIONAL_SECTIONS = {"realtime", "tuning", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning", "faults", "nclptc", "learning"}
 
 
 def _fmt_range(c):

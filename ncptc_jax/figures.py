@@ -102,3 +102,26 @@ def comparison_figures(runs: dict, outdir):
             ax[i, j].plot(t, r["tau"][:, j], lw=0.8)
             ax[i, j].set_title(f"{name}: tau{j + 1}", fontsize=8)
     _save(fig, outdir / "torques_all.png")
+
+
+def latency_figure(lat_us, period_us, path, title=""):
+    """Histogram (log counts) of the controller's compute time per step against the period,
+    and the compute time over the run."""
+    lat_us = np.asarray(lat_us)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.4))
+    hi = max(float(lat_us.max()), period_us) * 1.05
+    ax[0].hist(lat_us, bins=np.linspace(0.0, hi, 120), color="C0")
+    ax[0].set_yscale("log")
+    ax[0].axvline(period_us, color="r", ls="--", label=f"period {period_us:.0f} us")
+    for q, ls in ((50, ":"), (99, "-."), (99.9, "--")):
+        ax[0].axvline(np.percentile(lat_us, q), color="k", ls=ls, lw=0.8, label=f"p{q:g} {np.percentile(lat_us, q):.0f} us")
+    ax[0].set_xlabel("compute time per step [us]")
+    ax[0].set_ylabel("steps")
+    ax[0].legend(fontsize=7)
+    ax[1].plot(np.arange(len(lat_us)) * period_us * 1e-6, lat_us, lw=0.4)
+    ax[1].axhline(period_us, color="r", ls="--")
+    ax[1].set_yscale("log")
+    ax[1].set_xlabel("t [s]")
+    ax[1].set_ylabel("compute time [us]")
+    fig.suptitle(title, fontsize=9)
+    _save(fig, path)

@@ -65,16 +65,24 @@ class FilterState(NamedTuple):
 
 
 class ExcitationState(NamedTuple):
-    """Ring of block sums and the frozen pair.
+    """Ring of block sums, running window sums and the frozen pair.
 
-    blocks_T: (K, m, m); blocks_N: (K, m); idx, count: int32 scalars;
-    Theta_bar: (m, m); N_bar: (m,); lam_bar: scalar lambda_min(D Theta_bar D);
+    blocks_T: (K, m, m), blocks_N: (K, m) completed blocks (slot idx is the one the block
+    being accumulated will take, its old content is the oldest block);  cur_T (m, m),
+    cur_N (m,): the block being accumulated;  sum_T (m, m), sum_N (m,): the K - 1 completed
+    blocks other than slot idx (re-summed exactly once per block);  idx, count: int32
+    scalars;  Theta_bar: (m, m); N_bar: (m,); lam_bar: scalar lambda_min(D Theta_bar D);
     lam_win: scalar lambda_min of the current window; ie_time: first t with lam_bar >= sigma
-    (inf if never).
+    (inf if never);  U (m, m), s (m,): eigendecomposition of Gamma^1/2 Theta_bar Gamma^1/2
+    kept for the learning step when refresh = 'block' (zeros otherwise).
     """
 
     blocks_T: jax.Array
     blocks_N: jax.Array
+    cur_T: jax.Array
+    cur_N: jax.Array
+    sum_T: jax.Array
+    sum_N: jax.Array
     idx: jax.Array
     count: jax.Array
     Theta_bar: jax.Array
@@ -82,6 +90,8 @@ class ExcitationState(NamedTuple):
     lam_bar: jax.Array
     lam_win: jax.Array
     ie_time: jax.Array
+    U: jax.Array
+    s: jax.Array
 
 
 def split_regressor(arm, q, qd):
@@ -144,10 +154,11 @@ def block_steps(t_d: float, blocks: int, dt: float) -> int:
 
 def excitation_init(m, K, dtype):
     z = jnp.zeros((m, m), dtype)
+    zm = jnp.zeros((m,), dtype)
     return ExcitationState(
-        jnp.zeros((K, m, m), dtype), jnp.zeros((K, m), dtype), jnp.int32(0), jnp.int32(0),
-        z, jnp.zeros((m,), dtype), jnp.asarray(0.0, dtype), jnp.asarray(0.0, dtype),
-        jnp.asarray(jnp.inf, dtype))
+        jnp.zeros((K, m, m), dtype), jnp.zeros((K, m), dtype), z, zm, z, zm, jnp.int32(0), jnp.int32(0),
+        z, zm, jnp.asarray(0.0, dtype), jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype),
+        jnp.eye(m, dtype=dtype), zm)
 
 
 def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi"):
@@ -158,51 +169,115 @@ def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi"):
     return jax.lax.stop_gradient(LA.eigvalsh_min(Tn, eigh))
 
 
+def window(ex: ExcitationState):
+    """(Theta (m, m), N (m,)) of the current window: the K - 1 completed blocks other than
+    slot idx plus the block being accumulated (right after a block end: the K - 1 most
+    recent blocks, as the per-step law of eq. 25 sees them)."""
+    return ex.sum_T + ex.cur_T, ex.sum_N + ex.cur_N
+
+
+def scaled_data_matrix(Gamma, Theta_bar):
+    """S = Gamma^1/2 sym(Theta_bar) Gamma^1/2 (m, m): the matrix of the proximal learning step."""
+    rg = jnp.sqrt(Gamma)
+    return rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
+
+
 def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, block_steps: int,
-                    freeze: str, monitor: bool = True, eigh: str = "jacobi") -> ExcitationState:
+                    freeze: str, monitor: bool = True, eigh: str = "jacobi", refresh: str = "step",
+                    step_eigh: str = "lapack") -> ExcitationState:
     """Accumulate the window, then freeze per eq. (25) ('fixed': Theta_bar = Theta(t) for
     t < T_e) or by data ('best': keep the window with the largest lambda_min so far).
 
-    The excitation level lambda_min is evaluated once per block (at the step that completes
-    a block, `wrap`), not every step: `wrap` depends only on the step counter, which is not
-    batched, so under vmap this stays a real `lax.cond` and the eigensolve runs on one step
-    in block_steps (measured: it was 58 % of a GPU step at batch 65536). Theta_bar and
-    N_bar are exact every step; only the reported lambda_min / ie_time (and, for
-    freeze='best', the moments a window can be taken) have block resolution t_d / K.
+    Per step the cost is O(m^2): the block being accumulated gets dt W_f^T W_f and the
+    window is the running sum of the other K - 1 blocks plus it. Everything that needs the
+    whole ring or an eigensolve runs once per block, at the step that completes it
+    (`wrap`), inside a `lax.cond`: `wrap` depends only on the step counter, which is not
+    batched, so under vmap it stays a real branch (measured: a per-step eigensolve of the
+    monitor was 58 % of a GPU step at batch 65536). There the K - 1 sum is recomputed
+    exactly (no drift of a running subtraction), lambda_min is evaluated (the reported
+    lambda_min / ie_time have block resolution t_d / K), and with freeze='best' a window can
+    be taken.
+
+    refresh='step' (the paper's eq. 25): Theta_bar, N_bar follow the window every step
+    while t < T_e. refresh='block' (a named departure, README "Departures from the paper"): they are refreshed
+    at block ends only, from the full window of the K completed blocks, and the
+    eigendecomposition (U, s) of Gamma^1/2 Theta_bar Gamma^1/2 is computed there once, so
+    the implicit learning step costs O(m^2) per step (composite_update with `cache`).
     """
     K = ex.blocks_T.shape[0]
     dT = dt * (Wf.T @ Wf)
     dN = dt * (Wf.T @ tauf)
-    bT = ex.blocks_T.at[ex.idx].add(dT)
-    bN = ex.blocks_N.at[ex.idx].add(dN)
+    cur_T, cur_N = ex.cur_T + dT, ex.cur_N + dN
     count = ex.count + 1
     wrap = count >= block_steps
-    idx = jnp.where(wrap, (ex.idx + 1) % K, ex.idx)
-    bT = jnp.where(wrap, bT.at[idx].set(0.0), bT)
-    bN = jnp.where(wrap, bN.at[idx].set(0.0), bN)
-    count = jnp.where(wrap, 0, count)
-    Theta = jnp.sum(bT, axis=0)
-    N = jnp.sum(bN, axis=0)
     lam = lambda M: lambda_min_normalised(M, g.theta_scale, eigh)
-    if freeze == "fixed":
-        take = t < g.T_e
-        Theta_bar = jnp.where(take, Theta, ex.Theta_bar)
-        N_bar = jnp.where(take, N, ex.N_bar)
-        if monitor:
-            lam_win, lam_bar = jax.lax.cond(wrap, lambda: (lam(Theta), lam(Theta_bar)),
-                                            lambda: (ex.lam_win, ex.lam_bar))
-        else:
-            lam_win, lam_bar = ex.lam_win, ex.lam_bar
-    elif freeze == "best":
-        lam_win = jax.lax.cond(wrap, lambda: lam(Theta), lambda: ex.lam_win)
-        take = wrap & (lam_win > ex.lam_bar)
-        Theta_bar = jnp.where(take, Theta, ex.Theta_bar)
-        N_bar = jnp.where(take, N, ex.N_bar)
-        lam_bar = jnp.where(take, lam_win, ex.lam_bar)
-    else:
+    if freeze not in ("fixed", "best"):
         raise ValueError(f"freeze must be 'fixed' or 'best', got {freeze!r}")
+    if refresh not in ("step", "block"):
+        raise ValueError(f"refresh must be 'step' or 'block', got {refresh!r}")
+
+    # the ring write is a per-step O(m^2) in-place update (selected by wrap), kept out of
+    # the cond so that no branch passes the whole ring through
+    bT = ex.blocks_T.at[ex.idx].set(jnp.where(wrap, cur_T, ex.blocks_T[ex.idx]))
+    bN = ex.blocks_N.at[ex.idx].set(jnp.where(wrap, cur_N, ex.blocks_N[ex.idx]))
+    idx = jnp.where(wrap, (ex.idx + 1) % K, ex.idx)
+
+    def at_block_end():
+        full_T, full_N = ex.sum_T + cur_T, ex.sum_N + cur_N  # the K completed blocks: the whole window
+        sum_T = jnp.sum(bT, axis=0) - bT[idx]  # the K - 1 most recent, summed exactly
+        sum_N = jnp.sum(bN, axis=0) - bN[idx]
+        # the window at a block end: the paper's per-step window has just dropped the
+        # oldest block (K - 1 blocks); the block refresh takes the K completed ones
+        if refresh == "step":
+            win_T, win_N = sum_T, sum_N
+            if freeze == "fixed":
+                take = t < g.T_e
+                lam_win = lam(win_T) if monitor else ex.lam_win
+            else:
+                lam_win = lam(win_T)
+                take = lam_win > ex.lam_bar
+            Th = jnp.where(take, win_T, ex.Theta_bar)
+            Nb = jnp.where(take, win_N, ex.N_bar)
+            if freeze == "best":
+                lam_bar = jnp.where(take, lam_win, ex.lam_bar)
+            else:
+                lam_bar = lam(Th) if monitor else ex.lam_bar
+            return jnp.zeros_like(cur_T), jnp.zeros_like(cur_N), sum_T, sum_N, Th, Nb, lam_bar, lam_win, ex.U, ex.s
+        # refresh == "block": Theta_bar changes only here, so one eigensolve of the window
+        # serves both lambda_min reports, and the learning step's eigendecomposition is
+        # recomputed only when Theta_bar changed (a real branch for one environment). The
+        # monitor uses the learning step's solver here (LAPACK by default: the fused
+        # Jacobi sweeps cost milliseconds at m = 55), and the two solves are made to run
+        # one after the other (a data dependence): two concurrent LAPACK eigensolves
+        # deadlocked jaxlib 0.10.2's CPU runtime (see linalg.eigvalsh_min).
+        win_T, win_N = full_T, full_N
+        if monitor or freeze == "best":
+            lam_win = lambda_min_normalised(win_T, g.theta_scale, step_eigh)
+        else:
+            lam_win = ex.lam_win
+        take = (t < g.T_e) if freeze == "fixed" else (lam_win > ex.lam_bar)
+        Th = jnp.where(take, win_T, ex.Theta_bar)
+        Nb = jnp.where(take, win_N, ex.N_bar)
+        lam_bar = jnp.where(take, lam_win, ex.lam_bar)
+        S_new, _ = jax.lax.optimization_barrier((scaled_data_matrix(g.Gamma, Th), lam_win))
+        s, U = jax.lax.cond(take, lambda: tuple(jax.lax.stop_gradient(LA.eigh(S_new, step_eigh))),
+                            lambda: (ex.s, ex.U))
+        return jnp.zeros_like(cur_T), jnp.zeros_like(cur_N), sum_T, sum_N, Th, Nb, lam_bar, lam_win, U, s
+
+    def within_block():
+        Th, Nb = ex.Theta_bar, ex.N_bar
+        if refresh == "step" and freeze == "fixed":
+            take = t < g.T_e
+            Th = jnp.where(take, ex.sum_T + cur_T, Th)
+            Nb = jnp.where(take, ex.sum_N + cur_N, Nb)
+        return cur_T, cur_N, ex.sum_T, ex.sum_N, Th, Nb, ex.lam_bar, ex.lam_win, ex.U, ex.s
+
+    (cur_T, cur_N, sum_T, sum_N, Theta_bar, N_bar, lam_bar, lam_win, U, s) = jax.lax.cond(
+        wrap, at_block_end, within_block)
+    count = jnp.where(wrap, 0, count)
     ie_time = jnp.where((lam_bar >= g.sigma) & jnp.isinf(ex.ie_time), t, ex.ie_time)
-    return ExcitationState(bT, bN, idx, count, Theta_bar, N_bar, lam_bar, lam_win, ie_time)
+    return ExcitationState(bT, bN, cur_T, cur_N, sum_T, sum_N, idx, count, Theta_bar, N_bar, lam_bar, lam_win,
+                           ie_time, U, s)
 
 
 def epsilon_gain(g: LearningGains, eps):
@@ -245,11 +320,10 @@ def _divided(f, fp, s):
     return jnp.where(close, fp(mid), (f[:, None] - f[None, :]) / safe)
 
 
-@spectral_step.defjvp
-def _spectral_step_jvp(quadratic, eigh, primals, tangents):
-    S, c, v1, v2 = primals
-    dS, dc, dv1, dv2 = tangents
-    s, U = LA.eigh(S, eigh)
+def _spectral_jvp(s, U, c, v1, v2, dS, dc, dv1, dv2, quadratic):
+    """(y, dy) of y = U (f1(s) U^T v1 + f2(s) U^T v2) for S = U diag(s) U^T, with the
+    Daleckii-Krein divided differences for the tangent dS of S (finite when eigenvalues
+    coincide)."""
     f1, f2 = _step_weights(s, c, quadratic)
     a1, a2 = U.T @ v1, U.T @ v2
     y = U @ (f1 * a1 + f2 * a2)
@@ -266,8 +340,46 @@ def _spectral_step_jvp(quadratic, eigh, primals, tangents):
     return y, U @ dy_u
 
 
+@spectral_step.defjvp
+def _spectral_step_jvp(quadratic, eigh, primals, tangents):
+    S, c, v1, v2 = primals
+    dS, dc, dv1, dv2 = tangents
+    s, U = LA.eigh(S, eigh)
+    return _spectral_jvp(s, U, c, v1, v2, dS, dc, dv1, dv2, quadratic)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6,))
+def spectral_step_cached(S, U, s, c, v1, v2, quadratic=True):
+    """spectral_step with the eigendecomposition S = U diag(s) U^T given (computed once per
+    excitation block, refresh='block'): O(m^2). S itself is used only by the derivative,
+    which is taken with respect to S (the tangents of U, s are ignored: they are functions
+    of S), so forward-mode gradients equal spectral_step's."""
+    f1, f2 = _step_weights(s, c, quadratic)
+    return U @ (f1 * (U.T @ v1) + f2 * (U.T @ v2))
+
+
+@spectral_step_cached.defjvp
+def _spectral_step_cached_jvp(quadratic, primals, tangents):
+    S, U, s, c, v1, v2 = primals
+    dS, _, _, dc, dv1, dv2 = tangents
+    return _spectral_jvp(s, U, c, v1, v2, dS, dc, dv1, dv2, quadratic)
+
+
+def implicit_data_step(Gamma, Theta_bar, c, v1, n, quadratic=True, eigh="lapack", cache=None):
+    """G^1/2 y for y = f1(S) v1 + f2(S) G^1/2 n, S = G^1/2 Theta_bar G^1/2 (the proximal
+    step of a data term, in z = G^-1/2 theta coordinates); cache = (U, s) of S when it was
+    computed once per block (refresh='block'), else an eigensolve here."""
+    rg = jnp.sqrt(Gamma)
+    S = scaled_data_matrix(Gamma, Theta_bar)
+    if cache is None:
+        z = spectral_step(S, c, v1, rg * n, quadratic, eigh)
+    else:
+        z = spectral_step_cached(S, cache[0], cache[1], c, v1, rg * n, quadratic)
+    return rg * z
+
+
 def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt, step: str = "implicit",
-                     eigh: str = "lapack"):
+                     eigh: str = "lapack", cache=None):
     """One step of the composite learning law (27), corrected sign (spec §7):
 
     theta_hat' = Gamma [ c_eps kappa_eps Theta_bar^T Gamma eps - Y^T sigma ],  eps = N_bar - Theta_bar theta_hat,
@@ -285,6 +397,8 @@ def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt
       coordinates) so that no large terms cancel: stable for any gain, also in float32. It is the proximal (regularised least-squares) step of the
       eps term: a large gain turns it into a least-squares reset to Theta_bar^-1 N_bar along
       the excited directions while the tracking term keeps acting along the others.
+    cache: (U, s) of S kept in the ExcitationState (refresh='block'): the same step without
+      an eigensolve, O(m^2).
     Returns (theta_hat+ (m,), eps (m,)).
     """
     eps = N_bar - Theta_bar @ theta_hat
@@ -295,11 +409,9 @@ def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt
         new = theta_hat + dt * G * (kap * (Theta_bar.T @ (G * eps)) - track)
     elif step == "implicit":
         rg = jnp.sqrt(G)
-        S = rg[:, None] * (0.5 * (Theta_bar + Theta_bar.T)) * rg[None, :]
         # in z = G^-1/2 theta: z+ = w (z - dt t) + c s w n, with w = 1/(1 + c s^2) per
         # eigen-direction of S, n = G^1/2 N_bar, t = G^1/2 Y^T sigma; no large terms cancel
-        z_new = spectral_step(S, dt * kap, theta_hat / rg - dt * rg * track, rg * N_bar, True, eigh)
-        new = rg * z_new
+        new = implicit_data_step(G, Theta_bar, dt * kap, theta_hat / rg - dt * rg * track, N_bar, True, eigh, cache)
     else:
         raise ValueError(f"learning step must be 'implicit' or 'explicit', got {step!r}")
     return project(g, new), eps

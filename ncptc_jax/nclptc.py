@@ -56,7 +56,9 @@ class NCLPTC:
     'implicit' | 'explicit';  freeze: 'fixed' | 'best';  learn: False freezes theta_hat
     (pure predefined-time control with a fixed model);  monitor: compute lambda_min each step;
     eigh: 'lapack' | 'jacobi', the eigensolver of the learning step (linalg; the monitor's
-    lambda_min always uses the fused Jacobi sweep).
+    lambda_min always uses the fused Jacobi sweep);  refresh: 'step' (Theta_bar follows the
+    window every step, eq. 25) | 'block' (refreshed once per excitation block, with the
+    learning step's eigendecomposition: no eigensolve in the other steps; learning.py).
     """
 
     arm: Any
@@ -69,6 +71,7 @@ class NCLPTC:
     learn: bool = True
     monitor: bool = True
     eigh: str = "lapack"
+    refresh: str = "step"
     name: str = "nclptc"
     learns: bool = True
 
@@ -94,10 +97,11 @@ class NCLPTC:
             Wf = L.filtered_regressor(g.learn.a, filt, Y1)
         with jax.named_scope("nclptc_learning"):
             exc = L.excitation_step(g.learn, st.exc, Wf, filt.tauf, t, dt, self.block_steps,
-                                    self.freeze, self.monitor)
+                                    self.freeze, self.monitor, refresh=self.refresh, step_eigh=self.eigh)
             if self.learn:
                 theta_hat, _ = L.composite_update(g.learn, st.theta_hat, exc.Theta_bar, exc.N_bar, Y,
-                                                  sl.sigma, dt, self.learning_step, self.eigh)
+                                                  sl.sigma, dt, self.learning_step, self.eigh,
+                                                  (exc.U, exc.s) if self.refresh == "block" else None)
             else:
                 theta_hat = st.theta_hat
         with jax.named_scope("nclptc_torque"):

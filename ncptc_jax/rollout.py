@@ -131,6 +131,39 @@ def _disturbance(f: Faults, t):
     return f.d_bias + f.d_amp * jnp.sin(f.d_freq * t + f.d_phase)
 
 
+def update_metrics(ppf, m: Metrics, d_lo, d_hi, t, k, q, qd, q_d, tau_app, tau_prev, ie_time, dt):
+    """One step of the streaming metrics, against the true (noise-free) state q, qd and the
+    applied torque; returns (Metrics, the PPF transform at t, tau with non-finite entries
+    as 0). Shared by the rollout and the real-time loop (realtime.py), so both report the
+    same quantities."""
+    e = q - q_d
+    tr = _ppf.transform(ppf, d_lo, d_hi, t, e)
+    bad = ~jnp.all(tr.inside)
+    finite = jnp.all(jnp.isfinite(tau_app)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+    e_safe = jnp.where(jnp.isfinite(e), e, 0.0)
+    tau_safe = jnp.where(jnp.isfinite(tau_app), tau_app, 0.0)
+    met = Metrics(
+        violations=m.violations + (bad | ~finite).astype(jnp.int32),
+        first_violation=jnp.where((bad | ~finite) & jnp.isinf(m.first_violation), t, m.first_violation),
+        min_margin=jnp.minimum(m.min_margin, jnp.min(tr.margin)),
+        ise=m.ise + dt * e_safe**2,
+        iae=m.iae + dt * jnp.abs(e_safe),
+        effort=m.effort + dt * tau_safe**2,
+        tau_peak=jnp.maximum(m.tau_peak, jnp.abs(tau_safe)),
+        tau_tv=m.tau_tv + jnp.where(k > 0, jnp.abs(tau_safe - tau_prev), 0.0),
+        ie_time=ie_time,
+        nonfinite=m.nonfinite + (~finite).astype(jnp.int32),
+        first_nonfinite=jnp.where(~finite & jnp.isinf(m.first_nonfinite), t, m.first_nonfinite),
+    )
+    return met, tr, tau_safe
+
+
+def init_metrics(n, dtype) -> Metrics:
+    z = jnp.zeros((n,), dtype)
+    return Metrics(jnp.int32(0), jnp.asarray(jnp.inf, dtype), jnp.asarray(jnp.inf, dtype), z, z, z, z, z,
+                   jnp.asarray(jnp.inf, dtype), jnp.int32(0), jnp.asarray(jnp.inf, dtype))
+
+
 def _step(scn: Scenario, p: RolloutParams, c: _Carry):
     plant, ctrl, dt = scn.plant, scn.controller, scn.dt
     q, qd = plant.observe(c.plant)
@@ -150,29 +183,14 @@ def _step(scn: Scenario, p: RolloutParams, c: _Carry):
 
     # metrics against the true (noise-free) state
     q_d, qd_d, _ = R.derivatives(p.ref, c.t)
-    e = q - q_d
-    tr = _ppf.transform(p.ppf, c.d_lo, c.d_hi, c.t, e)
-    bad = ~jnp.all(tr.inside)
-    finite = jnp.all(jnp.isfinite(tau_app)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
-    m = c.met
-    e_safe = jnp.where(jnp.isfinite(e), e, 0.0)
-    tau_safe = jnp.where(jnp.isfinite(tau_app), tau_app, 0.0)
-    met = Metrics(
-        violations=m.violations + (bad | ~finite).astype(jnp.int32),
-        first_violation=jnp.where((bad | ~finite) & jnp.isinf(m.first_violation), c.t, m.first_violation),
-        min_margin=jnp.minimum(m.min_margin, jnp.min(tr.margin)),
-        ise=m.ise + dt * e_safe**2,
-        iae=m.iae + dt * jnp.abs(e_safe),
-        effort=m.effort + dt * tau_safe**2,
-        tau_peak=jnp.maximum(m.tau_peak, jnp.abs(tau_safe)),
-        tau_tv=m.tau_tv + jnp.where(c.k > 0, jnp.abs(tau_safe - c.tau_prev), 0.0),
-        ie_time=info.ie_time,
-        nonfinite=m.nonfinite + (~finite).astype(jnp.int32),
-        first_nonfinite=jnp.where(~finite & jnp.isinf(m.first_nonfinite), c.t, m.first_nonfinite),
-    )
+    met, tr, tau_safe = update_metrics(p.ppf, c.met, c.d_lo, c.d_hi, c.t, c.k, q, qd, q_d, tau_app, c.tau_prev,
+                                       info.ie_time, dt)
     rec = Record(c.t, q, qd, q_d, qd_d, tau_app, info.theta_hat, c.d_lo * tr.chi, c.d_hi * tr.chi,
                  info.lambda_min)
-    new = _Carry(c.t + dt, c.k + 1, new_plant, ctrl_state, c.d_lo, c.d_hi, tau_safe, delay_buf, key, met)
+    # the clock from the integer step counter (an accumulated t + dt drifts in float32:
+    # 1.3 ms behind after 7 s)
+    t_next = (c.k + 1).astype(c.t.dtype) * jnp.asarray(dt, c.t.dtype)
+    new = _Carry(t_next, c.k + 1, new_plant, ctrl_state, c.d_lo, c.d_hi, tau_safe, delay_buf, key, met)
     return new, rec
 
 
@@ -183,8 +201,7 @@ def init_carry(scn: Scenario, p: RolloutParams) -> _Carry:
     q_d0, _, _ = R.derivatives(p.ref, t0)
     d_lo, d_hi = _ppf.bounds_from_initial_error(p.ppf, p.q0 - q_d0)
     z = jnp.zeros((n,), dtype)
-    met = Metrics(jnp.int32(0), jnp.asarray(jnp.inf, dtype), jnp.asarray(jnp.inf, dtype), z, z, z, z, z,
-                  jnp.asarray(jnp.inf, dtype), jnp.int32(0), jnp.asarray(jnp.inf, dtype))
+    met = init_metrics(n, dtype)
     return _Carry(
         t0, jnp.int32(0), scn.plant.init(p.plant_params, p.q0, p.qd0),
         scn.controller.init(p.gains, t0, p.q0, p.qd0, p.ref), d_lo, d_hi, z,

@@ -140,3 +140,87 @@ def test_panda_config_nominal_inertia_is_sampled_data_stable():
         worst = max(worst, np.linalg.eigvals(np.linalg.solve(M, np.diag(lam))).real.max())
     gain = cfg["nclptc"]["kappa_cap"] + cfg["run"]["dt"] * cfg["nclptc"]["k0"]
     assert worst <= 1.25 and gain * worst < 2.0
+
+
+# ----------------------------------------------------------------------------- recursive dynamics
+# Inline models that exercise what the shipped arms do not: off-diagonal inertias
+# (fullinertia), rotated bodies and joints on tilted axes, anchors away from the body origin,
+# armature, damping, a slide joint in the middle of the chain and a branching tree.
+TREE_XML = """<mujoco><option gravity="0.3 -0.2 -9.81"/><worldbody>
+<body name="b1" pos="0.1 0.2 0.3" quat="0.9 0.1 -0.3 0.2">
+  <joint name="j1" type="hinge" axis="0.2 0.3 1" pos="0.05 -0.02 0.01" damping="0.2" armature="0.03"/>
+  <inertial pos="0.1 0.02 -0.03" mass="1.7" fullinertia="0.03 0.02 0.025 0.004 -0.003 0.002"/>
+  <body name="b2" pos="0.3 0 0.05" quat="0.7 0.7 0 0">
+    <joint name="s2" type="slide" axis="1 0.2 -0.1" damping="0.5" armature="0.1"/>
+    <inertial pos="0.0 0.05 0.1" quat="0.8 0.2 0.5 0.1" mass="0.8" diaginertia="0.01 0.012 0.006"/>
+    <body name="b3" pos="0 0.1 0.2" euler="0.3 -0.4 0.8">
+      <joint name="j3" type="hinge" axis="1 0 0.5" pos="0 0 -0.05" armature="0.02"/>
+      <inertial pos="0.02 -0.01 0.15" mass="0.6" fullinertia="0.008 0.009 0.004 0.001 0.0005 -0.0008"/>
+    </body>
+    <body name="b4" pos="0.1 -0.1 0" euler="-0.5 0.2 0.1">
+      <joint name="j4" type="hinge" axis="0 1 0.3" damping="0.05"/>
+      <inertial pos="0.05 0.05 0.0" mass="0.4" diaginertia="0.003 0.002 0.004"/>
+      <body name="b5" pos="0.12 0 0.04">
+        <inertial pos="0.01 0 0.02" mass="0.2" diaginertia="0.001 0.001 0.001"/>
+      </body>
+    </body>
+  </body>
+</body></worldbody></mujoco>"""
+
+
+def _mujoco_reference(xml, q, qd, acc):
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
+    mujoco.mj_inverse(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    rne = np.zeros(m.nv)
+    mujoco.mj_rne(m, d, 0, rne)
+    return d.qfrc_inverse.copy(), M, rne + m.dof_damping * qd
+
+
+@pytest.mark.parametrize("source", ["vp6242", "panda", TREE_XML, SLIDER_XML])
+def test_recursive_dynamics_against_mujoco_c(source):
+    """Spatial-algebra regressor, split regressor, mass matrix (CRBA) and bias (RNEA)
+    against MuJoCo's C engine at random states; the Christoffel regressor for v != qd and
+    the split against the Lagrangian oracle (the first implementation)."""
+    a = A.load_arm(source)
+    rng = np.random.default_rng(11)
+    fY = jax.jit(a.full_regressor)
+    fS = jax.jit(a.full_split_regressor)
+    fL = jax.jit(a.lagrangian_full_regressor)
+    fH = jax.jit(a.mass_matrix)
+    fb = jax.jit(a.bias)
+    th = jnp.asarray(a.theta_base)
+    for _ in range(6):
+        q, qd, v, acc = (rng.uniform(-2, 2, a.n) for _ in range(4))
+        tau, M, bias = _mujoco_reference(a.xml, q, qd, acc)
+        Q, QD, V, ACC = (jnp.asarray(x) for x in (q, qd, v, acc))
+        np.testing.assert_allclose(fY(Q, QD, QD, ACC) @ a.theta_full, tau, atol=1e-10)
+        np.testing.assert_allclose(fH(th, Q), M, atol=1e-10)
+        np.testing.assert_allclose(fb(th, Q, QD), bias, atol=1e-10)
+        # v != qd: the Christoffel-consistent C, entry by entry against the Lagrangian form
+        np.testing.assert_allclose(fY(Q, QD, V, ACC), fL(Q, QD, V, ACC), atol=1e-10)
+        Y1, Y2 = fS(Q, QD)
+        np.testing.assert_allclose(Y1 @ a.theta_full, M @ qd, atol=1e-10)
+        Hdot = jax.jvp(lambda qq: a.mass_matrix(th, qq), (Q,), (QD,))[1]
+        np.testing.assert_allclose(Y2 @ a.theta_full, bias - np.asarray(Hdot) @ qd, atol=1e-9)
+        b1, b2 = a.lagrangian_split_regressor(Q, QD)
+        s1, s2 = a.split_regressor(Q, QD)
+        np.testing.assert_allclose(s1, b1, atol=1e-10)
+        np.testing.assert_allclose(s2, b2, atol=1e-10)
+
+
+def test_tree_model_base_parameters_and_float32():
+    """The branching model: base parameters reproduce the torques; float32 regressor within
+    float32 rounding of MuJoCo's float64 torques."""
+    a = A.load_arm(TREE_XML)
+    assert a.n == 4 and a.m < a.m_full
+    rng = np.random.default_rng(12)
+    for _ in range(4):
+        q, qd, acc = (rng.uniform(-1.5, 1.5, a.n) for _ in range(3))
+        tau, _, _ = _mujoco_reference(a.xml, q, qd, acc)
+        Y32 = a.regressor(*(jnp.asarray(x, jnp.float32) for x in (q, qd, qd, acc)))
+        assert Y32.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(Y32, float) @ a.theta_base, tau, rtol=2e-4, atol=2e-4)

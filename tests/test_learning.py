@@ -102,7 +102,7 @@ def test_excitation_ring_matches_full_window():
     Ws = [jnp.asarray(rng.normal(size=(2, m))) for _ in range(40)]
     for k, W in enumerate(Ws):
         ex = L.excitation_step(g, ex, W, jnp.zeros(2), 0.0, 1.0, B, "fixed")
-        Theta = np.asarray(jnp.sum(ex.blocks_T, 0))
+        Theta = np.asarray(L.window(ex)[0])
         steps_in = (k + 1) if k + 1 <= K * B - 1 else (K - 1) * B + ((k + 1) % B)
         expect = sum(np.asarray(w.T @ w) for w in Ws[k + 1 - steps_in:k + 1])
         np.testing.assert_allclose(Theta, expect, rtol=1e-12, atol=1e-12)
@@ -127,7 +127,7 @@ def test_lambda_min_is_taken_once_per_block_and_exact_there():
         t = jnp.asarray(float(k))
         ex = step(ex, Ws[0, k], t)
         exs = vstep(exs, Ws[:, k], t)
-        Theta = np.asarray(jnp.sum(ex.blocks_T, 0))
+        Theta = np.asarray(L.window(ex)[0])
         if (k + 1) % B == 0:
             assert float(ex.lam_win) == pytest.approx(np.linalg.eigvalsh(D @ Theta @ D)[0], rel=1e-9, abs=1e-12)
         else:
@@ -197,3 +197,79 @@ def test_atomic_write_leaves_no_partial_file(tmp_path):
     assert not target.exists() and not list(tmp_path.iterdir())
     atomic_write_json(target, {"x": 1})
     assert target.read_text().strip().startswith("{")
+
+
+# ----------------------------------------------------------------------------- refresh = "block"
+def test_block_refresh_takes_full_windows_at_block_ends_only():
+    """refresh='block': Theta_bar, N_bar change only at block ends, where they equal the
+    exact sum over the K completed blocks (the window of t_d), until T_e; (U, s) is the
+    eigendecomposition of Gamma^1/2 Theta_bar Gamma^1/2 there."""
+    m, K, B = 3, 4, 5
+    G = jnp.asarray([0.5, 2.0, 1.0])
+    g = _lg(m, G)._replace(T_e=jnp.asarray(27.0))
+    rng = np.random.default_rng(9)
+    Ws = [jnp.asarray(rng.normal(size=(2, m))) for _ in range(40)]
+    taus = [jnp.asarray(rng.normal(size=2)) for _ in range(40)]
+    step = jax.jit(lambda ex, W, tau, t: L.excitation_step(g, ex, W, tau, t, 1.0, B, "fixed", refresh="block"))
+    ex = L.excitation_init(m, K, jnp.float64)
+    prev = np.asarray(ex.Theta_bar)
+    for k in range(40):
+        ex = step(ex, Ws[k], taus[k], jnp.asarray(float(k)))
+        if (k + 1) % B == 0 and k < 27:
+            lo = max(0, k + 1 - K * B)
+            expT = sum(np.asarray(w.T @ w) for w in Ws[lo:k + 1])
+            expN = sum(np.asarray(w.T @ tt) for w, tt in zip(Ws[lo:k + 1], taus[lo:k + 1]))
+            np.testing.assert_allclose(ex.Theta_bar, expT, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(ex.N_bar, expN, rtol=1e-12, atol=1e-12)
+            S = np.sqrt(G)[:, None] * expT * np.sqrt(G)[None, :]
+            np.testing.assert_allclose(np.asarray(ex.U) @ np.diag(ex.s) @ np.asarray(ex.U).T, S, atol=1e-10)
+        else:
+            np.testing.assert_array_equal(ex.Theta_bar, prev)
+        prev = np.asarray(ex.Theta_bar)
+
+
+def test_cached_step_equals_eigensolve_step_values_and_jvp():
+    """composite_update with the kept eigendecomposition = with a fresh eigensolve, in value
+    and in forward-mode derivative (with respect to theta_hat, Theta_bar and Gamma)."""
+    rng = np.random.default_rng(10)
+    m = 6
+    A = rng.normal(size=(m, 3))
+    Theta = jnp.asarray(A @ A.T)  # rank 3: repeated zero eigenvalues
+    N = jnp.asarray(rng.normal(size=m))
+    Y, sigma = jnp.asarray(rng.normal(size=(2, m))), jnp.asarray(rng.normal(size=2))
+    g = _lg(m, jnp.asarray(rng.uniform(0.2, 2.0, m)), eps_gain=1e6)
+    th = jnp.asarray(rng.normal(size=m))
+
+    def both(th, Theta, G):
+        gg = g._replace(Gamma=G)
+        s, U = jnp.linalg.eigh(L.scaled_data_matrix(G, Theta))
+        a = L.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit")[0]
+        b = L.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit", cache=jax.lax.stop_gradient((U, s)))[0]
+        return a, b
+
+    a, b = both(th, Theta, g.Gamma)
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    dirs = (jnp.asarray(rng.normal(size=m)), jnp.asarray(rng.normal(size=(m, m))), jnp.asarray(rng.normal(size=m)))
+    _, (ta, tb) = jax.jvp(both, (th, Theta, g.Gamma), dirs)
+    assert np.all(np.isfinite(ta))
+    np.testing.assert_allclose(ta, tb, rtol=1e-7, atol=1e-9)
+
+
+def test_block_refresh_closed_loop_identifies_and_keeps_bounds():
+    cfg = short_config(horizon=1.0, **{"learning.refresh": "block"})
+    b, traj, _ = simulate(cfg)
+    th = traj.record.theta_hat
+    err = np.linalg.norm(th - b.theta, axis=1) / np.linalg.norm(b.theta)
+    assert err[-1] < 0.05 and err[-1] < 0.5 * err[len(err) // 4]
+    assert int(traj.metrics.violations) == 0
+
+
+def test_rollout_clock_is_the_step_counter():
+    """t = k dt from the integer counter, not an accumulated float32 sum (1.3 ms behind at
+    7 s): the samples at whole seconds of a 7 s float32 run are whole to float32 rounding."""
+    cfg = short_config(horizon=7.0, **{"run.dtype": "float32", "run.record_every": 1000,
+                                       "learning.learn": False, "learning.monitor": False})
+    _, traj, _ = simulate(cfg)
+    t = np.asarray(traj.record.t)
+    assert t.dtype == np.float32
+    np.testing.assert_allclose(t, np.arange(7) * 1.0, atol=2e-6)

@@ -1,0 +1,322 @@
+"""A real-time controller: one compiled call per control period, state held between calls.
+
+    rt = RealTimeController(cfg)            # any controller of the library, from a config
+    rt.configure()                          # build, compile ahead of time, warm up
+    rt.activate(q, qd)                      # reset the state at the measured q, qd
+    tau = rt.update(t, q, qd)               # each period: (t since activation, q, qd) -> tau
+    rt.deactivate()                         # stop; rt.stats() holds the deadline account
+
+This is the lifecycle robot middleware expects (ros2_control's on_configure / on_activate /
+update / on_deactivate; libfranka's torque callback is `update`): nothing is traced or
+compiled after `configure`, and each `update` passes one flat state vector (donated, so
+updated in place), one input vector [t, q, qd, tau_last] and gets one output vector back:
+no new shapes, no per-leaf dispatch cost (measured: a state pytree of ~40 small arrays
+cost about 6 us per leaf per call on the 2-core CPU, more than the 7-joint regressor).
+
+The torque path is guarded, every limit a field of the config's `[realtime]` table:
+
+* non-finite guard: a NaN or inf in q, qd, the controller's torque or its new state never
+  reaches the output: the last good torque is held and the state is kept; after
+  `max_bad_steps` consecutive bad steps the controller faults (`fault` says why) and from
+  then on outputs zero torque until it is activated again;
+* torque-rate limit `rate_max` [N m/s] (per period: |tau - tau_last| <= rate_max dt);
+* torque saturation `tau_max` [N m] (default: controller.tau_max);
+* deadline account: each update's own compute time (the host call, dispatch included)
+  against `deadline` (default: the control period); misses counted, the longest kept.
+
+The learning controllers' filters are given the torque actually applied (after the guard,
+rate limit and saturation), so that the filtered torque matches what the arm received.
+
+`run_loop` closes the loop on MuJoCo's C engine (`mujoco.mj_step` on the same MJCF arm,
+RK4 at the control period), paced by the wall clock or as fast as possible; the command
+`ncptc realtime` writes its latency account, metrics and a latency histogram.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from . import build as _build
+from . import ppf as _ppf
+from . import references as R
+from . import rollout as RO
+
+
+def single_thread_cpu_flags() -> str:
+    """XLA flags for a real-time process on a CPU: no intra-op thread pool (measured on the
+    2-core machine: the 7-joint regressor per call 26 -> 18-23 us, a 2-link control step's
+    p99 roughly halved; a torque loop runs on one core). Set them in XLA_FLAGS before JAX
+    starts (the command line does, unless XLA_FLAGS is already set)."""
+    return "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+@dataclasses.dataclass
+class Safety:
+    """Limits of the torque path; see the module docstring. tau_max (n,) [N m]; rate_max
+    [N m/s] (inf: off); max_bad_steps: consecutive bad steps before a fault (libfranka stops
+    after 20 lost packets); deadline [s] (None: the control period)."""
+
+    tau_max: Any = math.inf
+    rate_max: float = math.inf
+    max_bad_steps: int = 20
+    deadline: float | None = None
+
+
+def safety_from_config(cfg) -> Safety:
+    rt = cfg.get("realtime") or {}
+    n = cfg["n"]
+    tau_max = np.broadcast_to(np.asarray(rt.get("tau_max", math.inf), float), (n,))
+    ctrl_max = np.broadcast_to(np.asarray(cfg["controller"]["tau_max"], float), (n,))
+    tau_max = np.where(np.isfinite(tau_max), tau_max, ctrl_max)
+    return Safety(tau_max.copy(), float(rt.get("rate_max", math.inf)), int(rt.get("max_bad_steps", 20)),
+                  rt.get("deadline") or None)
+
+
+def _commit_applied(state, tau):
+    """The learning controllers' filters get the applied torque (their filt.taup)."""
+    filt = getattr(state, "filt", None)
+    if filt is None or not hasattr(filt, "taup"):
+        return state
+    return state._replace(filt=filt._replace(taup=tau.astype(filt.taup.dtype)))
+
+
+class RealTimeController:
+    """Stateful real-time wrapper around any controller of the library (see module doc).
+
+    cfg: a validated config (config.load); controller: a name (default controller.name);
+    safety: a Safety (default from the config's [realtime] table).
+    Attributes after configure: n, m, dt, dtype, compile_s; after each update:
+    last_tau (n,), theta_hat (m,), lambda_min, fault (None or a reason), bad_steps.
+    """
+
+    def __init__(self, cfg, controller: str | None = None, safety: Safety | None = None):
+        self.cfg = cfg
+        self.name = controller or cfg["controller"]["name"]
+        self.safety = safety or safety_from_config(cfg)
+        self._configured = False
+        self.active = False
+
+    # ------------------------------------------------------------------ lifecycle
+    def configure(self):
+        """Build the controller, compile the step for one environment, warm it up."""
+        b = _build.build(self.cfg, self.name)
+        self.built = b
+        ctrl, g, ref = b.scenario.controller, b.params.gains, b.params.ref
+        self.ctrl, self.gains, self.ref = ctrl, g, ref
+        self.dt = float(b.scenario.dt)
+        self.dtype = b.dtype
+        self.n = int(b.params.q0.shape[0])
+        st0 = ctrl.init(g, jnp.asarray(0.0, b.dtype), b.params.q0, b.params.qd0, ref)
+        flat0, self._unravel = ravel_pytree(st0)
+        self.m = int(self.step_info_size(st0))
+        n, dt = self.n, self.dt
+        tau_max = jnp.asarray(self.safety.tau_max, b.dtype)
+        dtau = jnp.asarray(self.safety.rate_max * dt, b.dtype)
+        unravel = self._unravel
+
+        def step(flat, inp):
+            st = unravel(flat)
+            t, q, qd, tau_last = inp[0], inp[1:1 + n], inp[1 + n:1 + 2 * n], inp[1 + 2 * n:]
+            ok_in = jnp.isfinite(t) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+            qs, qds = jnp.where(ok_in, q, 0.0), jnp.where(ok_in, qd, 0.0)
+            ts = jnp.where(ok_in, t, 0.0)
+            tau_c, st_new, info = ctrl.step(g, st, ts, qs, qds, ref)
+            new_flat = ravel_pytree(st_new)[0]
+            # the state may hold inf by design (ie_time before IE), never NaN
+            ok = ok_in & jnp.all(jnp.isfinite(tau_c)) & ~jnp.any(jnp.isnan(new_flat))
+            tau = jnp.where(ok, tau_c, tau_last)
+            tau = jnp.clip(tau, tau_last - dtau, tau_last + dtau)
+            tau = jnp.clip(tau, -tau_max, tau_max)
+            st_new = _commit_applied(st_new, tau)
+            out_flat = jnp.where(ok, ravel_pytree(st_new)[0], flat)
+            th = jnp.where(ok, info.theta_hat, st.theta_hat)
+            diag = jnp.stack([ok.astype(tau.dtype), jnp.asarray(info.lambda_min, tau.dtype),
+                              jnp.asarray(info.ie_time, tau.dtype)])
+            out = jnp.concatenate([tau, diag, th.astype(tau.dtype)])
+            return out_flat, out
+
+        inp0 = jnp.zeros((1 + 3 * n,), b.dtype)
+        t0 = time.perf_counter()
+        self._step = jax.jit(step, donate_argnums=(0,)).lower(flat0, inp0).compile()
+        self._init = jax.jit(lambda q, qd: ravel_pytree(ctrl.init(g, jnp.asarray(0.0, b.dtype), q, qd, ref))[0]) \
+            .lower(b.params.q0, b.params.qd0).compile()
+        self.compile_s = time.perf_counter() - t0
+        self._configured = True
+        # warm-up on a scratch state (first executions touch fresh memory)
+        self.activate(np.asarray(b.params.q0), np.asarray(b.params.qd0))
+        for k in range(20):
+            self.update(k * dt, np.asarray(b.params.q0), np.asarray(b.params.qd0))
+        self.deactivate()
+        return self
+
+    @staticmethod
+    def step_info_size(st0):
+        th = getattr(st0, "theta_hat", None)
+        return 0 if th is None else int(np.size(th))
+
+    def activate(self, q, qd):
+        """Reset the controller state at the measured q, qd (time restarts at 0)."""
+        if not self._configured:
+            raise RuntimeError("configure() first")
+        q = jnp.asarray(np.asarray(q, float), self.dtype)
+        qd = jnp.asarray(np.asarray(qd, float), self.dtype)
+        self._flat = self._init(q, qd)
+        self._inp = np.zeros((1 + 3 * self.n,), dtype=np.dtype(self.dtype))
+        self.last_tau = np.zeros(self.n, dtype=np.dtype(self.dtype))
+        self.theta_hat = np.zeros(self.m)
+        self.lambda_min = 0.0
+        self.ie_time = math.inf
+        self.fault = None
+        self.bad_steps = 0
+        self._lat = []
+        self._bad_total = 0
+        self.active = True
+
+    def update(self, t, q, qd):
+        """One control period: (t [s] since activation, q (n,), qd (n,)) -> tau (n,)."""
+        t0 = time.perf_counter()
+        if not self.active or self.fault is not None:
+            tau = np.zeros(self.n, dtype=np.dtype(self.dtype))
+            self._lat.append(time.perf_counter() - t0)
+            return tau
+        n = self.n
+        inp = self._inp
+        inp[0] = t
+        inp[1:1 + n] = q
+        inp[1 + n:1 + 2 * n] = qd
+        inp[1 + 2 * n:] = self.last_tau
+        self._flat, out = self._step(self._flat, inp)
+        out = np.asarray(out)
+        tau = out[:n]
+        ok = out[n] > 0.5
+        self.lambda_min = float(out[n + 1])
+        self.ie_time = float(out[n + 2])
+        if self.m:
+            self.theta_hat = out[n + 3:]
+        if ok:
+            self.bad_steps = 0
+        else:
+            self.bad_steps += 1
+            self._bad_total += 1
+            if self.bad_steps >= self.safety.max_bad_steps:
+                self.fault = (f"{self.bad_steps} consecutive steps with a non-finite measurement, torque or "
+                              f"controller state (last at t = {float(t):.6g} s); torque set to zero")
+        self.last_tau = tau
+        self._lat.append(time.perf_counter() - t0)
+        return tau
+
+    def deactivate(self):
+        self.active = False
+
+    # ------------------------------------------------------------------ accounting
+    def stats(self) -> dict:
+        """Deadline account of the updates since activation: compute time per update [us]."""
+        lat = np.asarray(self._lat) * 1e6
+        dl = (self.safety.deadline or self.dt) * 1e6
+        if lat.size == 0:
+            return {"steps": 0}
+        return {"steps": int(lat.size), "period_us": self.dt * 1e6, "deadline_us": dl,
+                "misses": int(np.sum(lat > dl)), "miss_fraction": float(np.mean(lat > dl)),
+                "p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
+                "p999_us": float(np.percentile(lat, 99.9)), "max_us": float(lat.max()),
+                "mean_us": float(lat.mean()), "bad_steps_total": int(self._bad_total), "fault": self.fault}
+
+    def latencies_us(self) -> np.ndarray:
+        return np.asarray(self._lat) * 1e6
+
+
+# ----------------------------------------------------------------------------- the loop
+def mujoco_robot(cfg, built):
+    """(MjModel, MjData) of the configured arm for MuJoCo's C engine, at the built initial state."""
+    import mujoco
+
+    from .mjcf import mj_model_for
+
+    arm, _, phys = _build.make_arm(cfg)
+    m = mj_model_for(cfg, phys, arm)
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(built.params.q0, float)
+    d.qvel[:] = np.asarray(built.params.qd0, float)
+    return m, d
+
+
+def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us: float = 200.0):
+    """Close the loop with MuJoCo's C engine as the robot: each period read q, qd; call the
+    controller; apply tau (qfrc_applied); mj_step. Paced: each period starts at
+    t0 + k dt on the wall clock (sleep, then a short spin for the last `spin_us`); a late
+    step starts the next one at once. Returns the recorded arrays (dict of numpy)."""
+    import mujoco
+
+    m, d = mujoco_robot(rt.cfg, rt.built)
+    dt = rt.dt
+    steps = int(round(seconds / dt))
+    n = rt.n
+    rec = {k: np.zeros((steps, n)) for k in ("q", "qd", "tau")}
+    rec["theta_hat"] = np.zeros((steps, rt.m))
+    rec["lambda_min"] = np.zeros(steps)
+    rec["ie_time"] = np.full(steps, np.inf)
+    rec["t"] = np.arange(steps) * dt
+    rec["late_us"] = np.zeros(steps)
+    rt.activate(d.qpos.copy(), d.qvel.copy())
+    start = time.perf_counter()
+    for k in range(steps):
+        if paced:
+            target = start + k * dt
+            now = time.perf_counter()
+            if target - now > spin_us * 1e-6:
+                time.sleep(target - now - spin_us * 1e-6)
+            while time.perf_counter() < target:
+                pass
+            rec["late_us"][k] = (time.perf_counter() - target) * 1e6
+        q, qd = d.qpos.copy(), d.qvel.copy()
+        tau = rt.update(k * dt, q, qd)
+        rec["q"][k], rec["qd"][k], rec["tau"][k] = q, qd, tau
+        rec["theta_hat"][k] = rt.theta_hat
+        rec["lambda_min"][k] = rt.lambda_min
+        rec["ie_time"][k] = rt.ie_time
+        d.qfrc_applied[:] = tau
+        mujoco.mj_step(m, d)
+    rt.deactivate()
+    return rec
+
+
+def loop_metrics(rt: RealTimeController, rec: dict):
+    """metrics.json content of a loop run, with the rollout's own streaming metrics
+    (rollout.update_metrics) scanned over the recorded samples: the same definitions."""
+    from . import metrics as _metrics
+
+    b = rt.built
+    p = b.params
+    dtype = b.dtype
+    t = jnp.asarray(rec["t"], dtype)
+    q = jnp.asarray(rec["q"], dtype)
+    qd = jnp.asarray(rec["qd"], dtype)
+    tau = jnp.asarray(rec["tau"], dtype)
+    q_d, qd_d, _ = jax.vmap(lambda tt: R.derivatives(p.ref, tt))(t)
+    e0 = q[0] - q_d[0]
+    d_lo, d_hi = _ppf.bounds_from_initial_error(p.ppf, e0)
+
+    def body(c, x):
+        met, tau_prev, k = c
+        tt, qq, qqd, qq_d, ta, ie = x
+        met, tr, tau_safe = RO.update_metrics(p.ppf, met, d_lo, d_hi, tt, k, qq, qqd, qq_d, ta, tau_prev, ie, rt.dt)
+        return (met, tau_safe, k + 1), (d_lo * tr.chi, d_hi * tr.chi)
+
+    (met, _, _), (lower, upper) = jax.lax.scan(body, (RO.init_metrics(rt.n, dtype), jnp.zeros(rt.n, dtype),
+                                                      jnp.int32(0)),
+                                          (t, q, qd, q_d, tau, jnp.asarray(rec["ie_time"], dtype)))
+    th = rec["theta_hat"] if rt.m else np.zeros((len(rec["t"]), 0))
+    record = RO.Record(np.asarray(t), np.asarray(q), np.asarray(qd), np.asarray(q_d), np.asarray(qd_d),
+                       np.asarray(tau), th, np.asarray(lower), np.asarray(upper), rec["lambda_min"])
+    traj = RO.Trajectory(record, jax.tree_util.tree_map(np.asarray, met), th[-1])
+    horizon = len(rec["t"]) * rt.dt
+    out = _metrics.compute(traj, b.theta, horizon, b.Tf_bound, np.asarray(d_lo), np.asarray(d_hi),
+                           np.asarray(p.ppf.chi_inf), learns=b.scenario.controller.learns)
+    return out, traj
