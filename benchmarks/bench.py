@@ -164,6 +164,112 @@ def step_latency(reps=2000):
     return {"median_us": float(np.median(lat) * 1e6), "p99_us": float(np.percentile(lat, 99) * 1e6)}
 
 
+def _per_call_us(f, args, reps):
+    """Median and p99 [us] of single host calls of f(*args) (result waited for)."""
+    jax.block_until_ready(f(*args))
+    ts = np.empty(reps)
+    for i in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        ts[i] = time.perf_counter() - t0
+    return float(np.median(ts) * 1e6), float(np.percentile(ts, 99) * 1e6)
+
+
+def _in_scan_us(fn, n, reps=5, length=1000):
+    """[us] per evaluation of fn(q, qd, v, a) inside one compiled lax.scan over `length`
+    random states (no host dispatch per call: the cost inside a control loop)."""
+    X = jnp.asarray(np.random.default_rng(0).uniform(-1.5, 1.5, (length, 4, n)), jnp.float32)
+
+    @jax.jit
+    def many(X):
+        return jax.lax.scan(lambda c, x: (c + jnp.sum(fn(x[0], x[1], x[2], x[3])), None), jnp.float32(0.0), X)[0]
+
+    _, best = _time(many, X, reps=reps)
+    return best / length * 1e6
+
+
+def nlink_part(quick):
+    """Per arm (2-, 6-, 7-joint): the regressor per call for the recursive implementation,
+    the previous (Lagrangian) one, MuJoCo's C mj_inverse and Pinocchio's
+    computeJointTorqueRegressor (if `pin` is installed), all in this process; one full
+    NCLPTC control step through the real-time wrapper against MuJoCo's C engine (median,
+    p99); the compile time of a rollout. Runs with synchronous CPU dispatch."""
+    import mujoco
+
+    from ncptc_jax import realtime as RT
+    from ncptc_jax.arm import MODELS, load_arm
+
+    prev = jax.config.read("jax_cpu_enable_async_dispatch")
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    reps = 300 if quick else 2000
+    try:
+        import pinocchio as pin
+    except ImportError:  # the optional benchmark extra
+        pin = None
+    rows = []
+    for name, cfg_name in (("two_link", "case1_regulation"), ("vp6242", "vp6242_tracking"), ("panda", "panda_tracking")):
+        t0 = time.perf_counter()
+        arm = load_arm.__wrapped__(name)  # uncached: the start-up cost of a run
+        load_s = time.perf_counter() - t0
+        n = arm.n
+        x = [jnp.asarray(v, jnp.float32) for v in np.random.default_rng(1).uniform(-1, 1, (4, n))]
+        row = {"arm": name, "n": n, "m_full": arm.m_full, "r_base": arm.m, "load_arm_s": load_s}
+        for label, fn in (("recursive", arm.full_regressor), ("lagrangian_previous", arm.lagrangian_full_regressor)):
+            f = jax.jit(fn)
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*x))
+            row[f"regressor_{label}_compile_s"] = time.perf_counter() - t0
+            med, p99 = _per_call_us(f, x, reps if label == "recursive" else max(100, reps // 10))
+            row[f"regressor_{label}_call_us"] = med
+            row[f"regressor_{label}_call_p99_us"] = p99
+            row[f"regressor_{label}_in_scan_us"] = _in_scan_us(fn, n, length=1000 if label == "recursive" else 100)
+        m = mujoco.MjModel.from_xml_path(str(MODELS / f"{name}.xml"))
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:], d.qacc[:] = (np.asarray(v, float) for v in x[:3])
+        ts = np.empty(reps)
+        for i in range(reps):
+            t0 = time.perf_counter()
+            mujoco.mj_inverse(m, d)
+            ts[i] = time.perf_counter() - t0
+        row["mj_inverse_call_us"] = float(np.median(ts) * 1e6)
+        if pin is not None:
+            pm = pin.buildModelFromMJCF(str(MODELS / f"{name}.xml"))
+            pm.gravity.linear = np.asarray(m.opt.gravity)
+            pd = pm.createData()
+            q, v, a = (np.asarray(u, float) for u in x[:3])
+            for i in range(reps):
+                t0 = time.perf_counter()
+                pin.computeJointTorqueRegressor(pm, pd, q, v, a)
+                ts[i] = time.perf_counter() - t0
+            row["pinocchio_regressor_call_us"] = float(np.median(ts) * 1e6)
+            # the yardstick computes the same dynamics: RNEA against mj_inverse less damping and armature
+            mujoco.mj_inverse(m, d)
+            ref = d.qfrc_inverse - m.dof_damping * d.qvel - m.dof_armature * d.qacc
+            row["pinocchio_rnea_vs_mj_inverse_max_abs"] = float(np.max(np.abs(pin.rnea(pm, pd, q, v, a) - ref)))
+            row["ratio_recursive_in_scan_to_pinocchio"] = row["regressor_recursive_in_scan_us"] / row["pinocchio_regressor_call_us"]
+            row["ratio_recursive_call_to_pinocchio"] = row["regressor_recursive_call_us"] / row["pinocchio_regressor_call_us"]
+        # one full control step (the real-time wrapper, MuJoCo C as the robot, unpaced)
+        cfg = C.load(ROOT / "configs" / f"{cfg_name}.toml")
+        rt = RT.RealTimeController(cfg).configure()
+        RT.run_loop(rt, 0.5 if quick else 3.0, paced=False)
+        st = rt.stats()
+        row.update({"control_step_config": cfg_name, "control_step_refresh": cfg["learning"]["refresh"],
+                    "control_step_p50_us": st["p50_us"], "control_step_p99_us": st["p99_us"],
+                    "control_step_p999_us": st["p999_us"], "control_step_max_us": st["max_us"],
+                    "control_step_compile_s": rt.compile_s})
+        # compile time of a (short) rollout of the config, MJX plant for the n-link arms
+        cfg = _cfg(cfg_name, 20)
+        b = B.build(cfg)
+        t0 = time.perf_counter()
+        RO.make_rollout(b.scenario).lower(b.params).compile()
+        row["rollout_compile_s"] = time.perf_counter() - t0
+        rows.append(row)
+        print("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()),
+              flush=True)
+    jax.config.update("jax_cpu_enable_async_dispatch", prev)
+    return rows
+
+
 ABLATION = {  # what each learning-law piece costs in the scan body (closed-form 2-link)
     "full (lapack eigh)": {},
     "full (jacobi eigh)": {"learning.eigh": "jacobi"},
@@ -205,8 +311,11 @@ def main(args):
     quick = args.quick
     parts = set((getattr(args, "parts", None) or "numpy,closed,mjx2,mjx6,latency").split(","))
     over = {"learning.eigh": args.eigh} if getattr(args, "eigh", None) else {}
+    if getattr(args, "refresh", None):
+        over["learning.refresh"] = args.refresh
     res = {"device": f"{dev.platform}: {dev.device_kind}", "devices": len(jax.devices()), "jax": jax.__version__,
            "eigh": getattr(args, "eigh", None) or "config default",
+           "refresh": getattr(args, "refresh", None) or "config default",
            "host": platform.processor() or platform.machine(), "python": sys.version.split()[0], "quick": quick}
     path = out / "bench.json"
 
@@ -221,7 +330,7 @@ def main(args):
 
     steps = 200 if quick else 1000
     if gpu:
-        batches = [1, 256, 4096, 16384, 65536, 262144, 1048576] if not quick else [1, 1024, 16384]
+        batches = [1, 4096, 65536, 262144, 524288] if not quick else [1, 1024, 16384]
     else:
         batches = [1, 16, 256, 1024, 4096] if not quick else [1, 64, 1024]
     print(f"device {res['device']}", flush=True)
@@ -251,7 +360,13 @@ def main(args):
         s6 = 200 if gpu else 50
         res["mjx_6joint"] = loop_case("vp6242_tracking", "mjx", b6, s6, sink=sink("mjx_6joint"), **over)
         res["bare_mjx_6joint"] = bare_mjx("vp6242_tracking", b6, s6)
+        res["mjx_6joint_loop_over_bare"] = {r["batch"]: r["env_steps_per_s"] / bb["env_steps_per_s"]
+                                            for r, bb in zip(res["mjx_6joint"], res["bare_mjx_6joint"])}
         res["c_mj_step_6joint_steps_per_s"] = c_mj_step("vp6242_tracking", 20000)
+        save()
+    if "nlink" in parts:
+        res["nlink"] = nlink_part(quick)
+        res["xla_flags"] = __import__("os").environ.get("XLA_FLAGS", "")
         save()
     if "ablation" in parts:
         res["ablation_closed_form_2link"] = ablation(65536 if gpu else 1024, 200 if gpu else 100)
@@ -269,4 +384,5 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--parts", default=None, help="comma list of numpy,closed,mjx2,mjx6,ablation,latency")
     ap.add_argument("--eigh", default=None, choices=["lapack", "jacobi"], help="override learning.eigh")
+    ap.add_argument("--refresh", default=None, choices=["step", "block"], help="override learning.refresh")
     sys.exit(main(ap.parse_args()))

@@ -30,7 +30,7 @@ def run_metrics(cfg, b, traj):
     e0 = np.asarray(p.q0) - np.asarray(R.derivatives(p.ref, np.asarray(0.0, p.q0.dtype))[0])
     d_lo, d_hi = (np.asarray(x) for x in _ppf.bounds_from_initial_error(p.ppf, e0))
     return _metrics.compute(traj, b.theta, b.scenario.steps * b.scenario.dt, b.Tf_bound, d_lo, d_hi, np.asarray(p.ppf.chi_inf),
-                            learns=b.scenario.controller.learns)
+                            learns=b.scenario.controller.learns, param_names=b.param_names)
 
 
 def trajectory_arrays(b, traj) -> dict:

@@ -211,9 +211,18 @@ def build(cfg, controller: str | None = None) -> Built:
                        f(fc["noise_qd"]), f(fc["plant_tau_max"]), f(fc["payload_time"]))
     params = RO.RolloutParams(gains, plant_params, after, ref, q0, qd0, make_ppf(cfg, dtype), faults,
                               jax.random.PRNGKey(run["seed"]))
-    nc = cfg["nclptc"]
-    Ts = float(np.max(nc["Ts"])) if nc["Ts"] is not None else float("nan")
-    Tc = float(nc["Tc"]) if nc["Tc"] is not None else float("nan")
-    T_e = float(cfg["learning"]["T_e"]) if cfg["learning"]["T_e"] is not None else float("nan")
+    # Tf_bound: NCLPTC's predefined-time bound T_f <= T_s + T_c + T_e on the identification
+    # (and hence convergence) time. None where no such bound exists: the other controllers
+    # have none, and with learning.freeze = "best" the excitation window is the best-excited
+    # one seen so far, taken at a data-dependent time (any block end, also after the
+    # configured T_e), so T_s + T_c + T_e from the configured T_e is not a bound. (A NaN from
+    # a missing T_s / T_c / T_e also becomes None in metrics.json.)
+    Tf_bound = None
+    if name == "nclptc" and cfg["learning"]["freeze"] == "fixed":
+        nc = cfg["nclptc"]
+        Ts = float(np.max(nc["Ts"])) if nc["Ts"] is not None else float("nan")
+        Tc = float(nc["Tc"]) if nc["Tc"] is not None else float("nan")
+        T_e = float(cfg["learning"]["T_e"]) if cfg["learning"]["T_e"] is not None else float("nan")
+        Tf_bound = Ts + Tc + T_e
     names = getattr(arm, "param_names", tuple(f"theta{i + 1}" for i in range(arm.m)))
-    return Built(scn, params, arm, np.asarray(theta_true), names, dtype, Ts + Tc + T_e)
+    return Built(scn, params, arm, np.asarray(theta_true), names, dtype, Tf_bound)

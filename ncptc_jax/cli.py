@@ -196,8 +196,9 @@ def main(argv=None):
     p.add_argument("--out", default="out/bench")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--parts", default=None,
-                   help="comma list of numpy,closed,mjx2,mjx6,ablation,latency (default all but ablation)")
+                   help="comma list of numpy,closed,mjx2,mjx6,mjx7,nlink,ablation,latency (default all but ablation and nlink)")
     p.add_argument("--eigh", default=None, choices=["lapack", "jacobi"], help="override learning.eigh of the configs")
+    p.add_argument("--refresh", default=None, choices=["step", "block"], help="override learning.refresh of the configs")
     p.set_defaults(fn=cmd_bench)
     args = ap.parse_args(argv)
     from .config import ConfigError

@@ -10,6 +10,8 @@ COLUMNS = [
     ("settle_time", "settle [s] (per joint)", min),
     ("param_error_final", "param err final", min),
     ("param_time_5pct", "t(param<5%) [s]", min),
+    ("param_error_worst_final", "worst param err final", min),  # max_i |theta_hat_i - theta_i| / s_i
+    ("param_time_5pct_all", "t(all params<5%) [s]", min),
     ("tau_peak", "peak |tau| [N m]", min),
     ("tau_tv", "TV(tau) [N m/s]", min),
 ]
@@ -48,9 +50,14 @@ def markdown_table(results: dict) -> str:
         cells = []
         for key, _, _ in COLUMNS:
             s = _fmt(results[n].get(key))
+            if key == "param_error_worst_final" and results[n].get("param_worst_name"):
+                s += f" ({results[n]['param_worst_name']})"
             cells.append(f"**{s}**" if n in best[key] else s)
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Bold: best in the column (sum over joints for per-joint columns). "
-                 "Where a baseline is bold, it beats NCLPTC on that metric.")
+                 "Where a baseline is bold, it beats NCLPTC on that metric. "
+                 "Param err: ||theta_hat - theta|| / ||theta||; worst param err: max_i |theta_hat_i - theta_i| / s_i "
+                 "(its parameter in brackets), s_i = max(|theta_i|, 1e-3 max_j |theta_j|); "
+                 "t(all params<5%): from when every parameter stays within 5 % of s_i.")
     return "\n".join(lines) + "\n"

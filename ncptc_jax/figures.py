@@ -55,6 +55,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
         a.set_xlabel("t [s]")
         a.legend()
         _save(fig, outdir / "theta_norm.png")
+        _param_errors_figure(t, th, theta, param_names, outdir / "param_errors.png", title)
 
     fig, ax = plt.subplots(n, 1, figsize=(7, 2.2 * n), sharex=True, squeeze=False)
     for j in range(n):
@@ -62,6 +63,35 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
         ax[j, 0].set_ylabel(f"tau{j + 1} [N m]")
     ax[-1, 0].set_xlabel("t [s]")
     _save(fig, outdir / "torques.png")
+
+
+def _param_errors_figure(t, th, theta, param_names, path, title=""):
+    """Each parameter's relative error |theta_hat_i - theta_i| / s_i (metrics.param_scale)
+    on a log scale, the 5 % line, and the worst one at the end highlighted."""
+    from .metrics import param_relative_errors, param_scale
+
+    m = len(theta)
+    names = [param_names[i] if i < len(param_names) else f"theta{i + 1}" for i in range(m)]
+    rel = param_relative_errors(th, theta)
+    worst = int(np.argmax(rel[-1]))
+    plot = np.where(np.isfinite(rel), np.maximum(rel, 1e-9), np.nan)  # 0 -> floor; non-finite: gaps
+    floored = np.abs(theta) < param_scale(theta)
+    fig, a = plt.subplots(figsize=(8, 3.6))
+    for i in range(m):
+        lab = names[i] + (" (s = 1e-3 max|theta|)" if floored[i] else "")
+        if i == worst:
+            continue
+        a.semilogy(t, plot[:, i], lw=0.9, alpha=0.75, label=lab if m <= 16 else None)  # many: unlabelled
+    fin = rel[-1, worst]
+    a.semilogy(t, plot[:, worst], color="k", lw=2.2,
+               label=f"worst: {names[worst]}" + (f" ({fin:.2g})" if np.isfinite(fin) else " (non-finite)")
+               + (" (s = 1e-3 max|theta|)" if floored[worst] else ""))
+    a.axhline(0.05, color="r", ls="--", lw=1, label="5 %")
+    a.set_xlabel("t [s]")
+    a.set_ylabel("|theta_hat_i - theta_i| / s_i")
+    a.set_title(f"{title} per-parameter relative error, s_i = max(|theta_i|, 1e-3 max_j |theta_j|)", fontsize=9)
+    a.legend(fontsize=7, ncol=2 if 8 < m <= 16 else 1, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    _save(fig, path)
 
 
 def comparison_figures(runs: dict, outdir):

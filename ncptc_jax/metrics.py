@@ -41,13 +41,48 @@ def time_below(t, ratio, level=0.05):
     return float(t[last + 1]) if last + 1 < len(t) else None
 
 
-def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True):
+PARAM_SCALE_FLOOR = 1e-3  # relative to max_j |theta_j|
+
+
+def param_scale(theta):
+    """(m,) scale s_i of each parameter for its relative error: s_i = max(|theta_i|,
+    1e-3 max_j |theta_j|), so a parameter that is (near) 0 is measured against 1e-3 of the
+    largest one instead of dividing by ~0. If every theta_j is 0 the scale is 1 (absolute
+    error)."""
+    a = np.abs(np.asarray(theta, dtype=np.float64))
+    top = float(a.max()) if a.size else 0.0
+    if not top > 0:
+        return np.ones_like(a)
+    return np.maximum(a, PARAM_SCALE_FLOOR * top)
+
+
+def param_relative_errors(theta_hat, theta):
+    """(T, m) |theta_hat_i - theta_i| / s_i (s_i: `param_scale`); inf where not finite."""
+    rel = np.abs(np.asarray(theta_hat, dtype=np.float64) - np.asarray(theta, dtype=np.float64)[None]) \
+        / param_scale(theta)[None]
+    return np.where(np.isfinite(rel), rel, np.inf)
+
+
+def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, param_names=None):
     """metrics.json content. traj: a Trajectory of numpy arrays (single run); horizon:
-    steps * dt [s] (the streaming integrals cover every step, whatever was recorded).
+    steps * dt [s] (the streaming integrals cover every step, whatever was recorded);
+    Tf_bound: NCLPTC's T_s + T_c + T_e, or None where there is no such bound (build.build);
+    param_names: (m,) names of the parameters (Built.param_names), else theta1..theta_m.
 
     A run diverged when any step had a non-finite q, qd or tau: `diverged` is then true and
     `divergence_time` the time of the first such step (else null); every value that is not
-    finite is None (null in JSON)."""
+    finite is None (null in JSON).
+
+    Parameter identification (learning controllers; None otherwise), on the recorded samples:
+      param_error_final, param_time_5pct: ||theta_hat - theta|| / ||theta|| at the end, and
+        the time after which it stays < 5 % (dominated by the largest parameter);
+      param_error_per_param_final: (m,) |theta_hat_i - theta_i| / s_i at the end, with
+        s_i = max(|theta_i|, 1e-3 max_j |theta_j|) (`param_scale`: |theta_i| except for
+        parameters near 0, which are measured against 1e-3 of the largest);
+      param_error_worst_final: the largest of them; param_worst_name: its parameter's name;
+      param_time_5pct_all: the time after which EVERY parameter stays within 5 % of its own
+        scale (max_i of the relative errors < 0.05, as `time_below`), None if never.
+    A non-finite estimate makes its error None, and the worst error / name None."""
     r, m = traj.record, traj.metrics
     t = np.asarray(r.t)
     e = np.asarray(r.q) - np.asarray(r.q_d)
@@ -60,7 +95,7 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True):
         "settle_time": settle_time(t, e, np.asarray(d_lo) * chi_inf, np.asarray(d_hi) * chi_inf),
         "rmse": _finite_list(np.sqrt(np.asarray(m.ise) / horizon)),
         "iae": _finite_list(m.iae),
-        "Tf_bound": _finite_or_none(Tf_bound),
+        "Tf_bound": None if Tf_bound is None else _finite_or_none(Tf_bound),
         "ie_time": _finite_or_none(m.ie_time),
         "lambda_min_final": _finite_or_none(np.asarray(r.lambda_min)[-1]),
         "tau_peak": _finite_list(m.tau_peak),
@@ -75,7 +110,18 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True):
         ratio = np.where(np.isfinite(ratio), ratio, np.inf)
         out["param_error_final"] = float(ratio[-1]) if np.isfinite(ratio[-1]) else None
         out["param_time_5pct"] = time_below(t, ratio, 0.05)
+        rel = param_relative_errors(th, theta)  # (T, m), inf where not finite
+        final = rel[-1]
+        out["param_error_per_param_final"] = _finite_list(final)
+        worst = int(np.argmax(final)) if final.size else None
+        ok = worst is not None and bool(np.all(np.isfinite(final)))
+        names = tuple(param_names) if param_names is not None and len(param_names) == len(theta) \
+            else tuple(f"theta{i + 1}" for i in range(len(theta)))
+        out["param_error_worst_final"] = float(final[worst]) if ok else None
+        out["param_worst_name"] = str(names[worst]) if ok else None
+        out["param_time_5pct_all"] = time_below(t, rel.max(axis=1), 0.05) if final.size else None
     else:
-        out["param_error_final"] = None
-        out["param_time_5pct"] = None
+        for k in ("param_error_final", "param_time_5pct", "param_error_per_param_final", "param_error_worst_final",
+                  "param_worst_name", "param_time_5pct_all"):
+            out[k] = None
     return out

@@ -26,10 +26,11 @@ def mj_model_for(cfg, phys, arm=None) -> mujoco.MjModel:
 
 
 def mjx_plant(arm, cfg, phys, dtype):
-    """(MJXPlant, mjx.Model) for the configured arm."""
+    """(MJXPlant, MJXParams) for the configured arm: the mjx.Model is static in the plant,
+    its masses, inertias and damping are the traced plant parameters."""
     from mujoco import mjx
 
     m = mj_model_for(cfg, phys, arm)
     mx = mjx.put_model(m, impl="jax")
     d = mjx.make_data(mx)
-    return P.MJXPlant(template=d, dtype=dtype), mx
+    return P.MJXPlant(template=d, dtype=dtype, model=mx), P.mjx_params(mx)

@@ -61,17 +61,31 @@ class ClosedFormPlant:
         return RigidState(q, qd)
 
 
+class MJXParams(NamedTuple):
+    """The traced part of the MJX plant: what a payload change scales (body masses
+    (nbody,), body inertias (nbody, 3), joint damping (nv,)). The rest of the mjx.Model is
+    static in MJXPlant.model, so XLA folds it as constants (measured on the 2-core CPU, the
+    6-joint loop: 6.3 ms per step with the whole model traced, against 0.52 ms for bare
+    mjx.step with the model constant)."""
+
+    body_mass: jax.Array
+    body_inertia: jax.Array
+    dof_damping: jax.Array
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class MJXPlant:
-    """MuJoCo MJX plant: mjx.step with qfrc_applied = tau. `params` is the mjx.Model
-    (so that payload variations can be vmapped); dt must equal the model's timestep
-    (checked when the plant is built by the config layer)."""
+    """MuJoCo MJX plant: mjx.step with qfrc_applied = tau. `model` is the mjx.Model (static);
+    the traced `params` (MJXParams) replace its masses, inertias and damping, so payload
+    variations can be vmapped; dt must equal the model's timestep (checked when the plant
+    is built by the config layer)."""
 
     template: Any  # an mjx.Data template (arrays), for init
     dtype: Any = None  # the controller's dtype; observations are cast to it
+    model: Any = None  # the mjx.Model
     name: str = "mjx"
 
-    def init(self, model, q0, qd0):
+    def init(self, params, q0, qd0):
         d = self.template.replace(qpos=q0.astype(self.template.qpos.dtype),
                                   qvel=qd0.astype(self.template.qvel.dtype))
         return d
@@ -81,16 +95,25 @@ class MJXPlant:
             return d.qpos, d.qvel
         return d.qpos.astype(self.dtype), d.qvel.astype(self.dtype)
 
-    def step(self, model, d, tau, dt):
+    def step(self, params, d, tau, dt):
         from mujoco import mjx
+        model = params if self.model is None else self.model.replace(
+            body_mass=params.body_mass, body_inertia=params.body_inertia, dof_damping=params.dof_damping)
         d = d.replace(qfrc_applied=tau.astype(d.qfrc_applied.dtype))
         return mjx.step(model, d)
+
+
+def mjx_params(model) -> MJXParams:
+    """The traced payload parameters of an mjx.Model."""
+    return MJXParams(model.body_mass, model.body_inertia, model.dof_damping)
 
 
 def scale_payload(params, s):
     """Plant parameters with the payload scaled by the scalar s: theta * s for the closed
     form; for an mjx.Model its body masses, body inertias and joint damping times s, the
     same change (every inertial and friction parameter is linear in them)."""
+    if isinstance(params, MJXParams):
+        return MJXParams(params.body_mass * s, params.body_inertia * s, params.dof_damping * s)
     if hasattr(params, "body_mass"):
         return params.replace(body_mass=params.body_mass * s, body_inertia=params.body_inertia * s,
                               dof_damping=params.dof_damping * s)

@@ -82,9 +82,17 @@ def two_link_ik(x, l1, l2, elbow=1.0):
     c2 = (|x|^2 - l1^2 - l2^2) / (2 l1 l2); q2 = elbow * atan2(sqrt(1 - c2^2), c2);
     q1 = atan2(x2, x1) - atan2(l2 sin q2, l1 + l2 cos q2). For l1 = l2 = 0.5 this is the
     paper's eq. (50) with its 'arctan' read as the correct atan2/arccos.
+
+    c2 is clamped to [-1 + margin, 1 - margin] so that a target on or beyond the workspace
+    boundary (|x| >= l1 + l2, or the folded arm at |x| = |l1 - l2|) gives a finite angle and
+    a finite derivative (d sqrt(1 - c2^2) / d c2 is infinite at |c2| = 1). margin =
+    max(1e-9, 4 eps) of c2's dtype: 1e-9 in float64 (as before); in float32, where
+    1 - 1e-9 rounds to 1 and would clamp nothing, 4 eps = 4.8e-7, i.e. |sin q2| >= 1e-3.
     """
     r2 = jnp.sum(x**2)
-    c2 = jnp.clip((r2 - l1**2 - l2**2) / (2.0 * l1 * l2), -1.0 + 1e-9, 1.0 - 1e-9)
+    c2 = (r2 - l1**2 - l2**2) / (2.0 * l1 * l2)
+    margin = max(1e-9, 4.0 * float(jnp.finfo(c2.dtype).eps))  # dtype is static: a Python float
+    c2 = jnp.clip(c2, -1.0 + margin, 1.0 - margin)
     s2 = elbow * jnp.sqrt(1.0 - c2**2)
     q2 = jnp.arctan2(s2, c2)
     q1 = jnp.arctan2(x[1], x[0]) - jnp.arctan2(l2 * s2, l1 + l2 * c2)

@@ -71,7 +71,10 @@ for name, (b, tr, m) in out.items():
     print(name, "IE time:", m["ie_time"], "lambda_min(final):", m["lambda_min_final"], "T_f bound:", m["Tf_bound"],
           "param error < 5% from", m["param_time_5pct"])
 ax[0].set_title("lambda_min of the normalised frozen excitation matrix"); ax[1].set_title("||theta_hat - theta|| / ||theta||")
-ax[1].axvline(out["steps (IE)"][2]["Tf_bound"], color="k", ls=":", label="T_s + T_c + T_e")
+# freeze = "best" has no T_f bound (the window taken is data dependent): the configured
+# T_s + T_c + T_e is drawn for reference only
+Tref = float(np.max(steps["nclptc"]["Ts"]) + np.max(steps["nclptc"]["Tc"]) + steps["learning"]["T_e"])
+ax[1].axvline(Tref, color="k", ls=":", label="configured T_s + T_c + T_e (no bound with freeze='best')")
 for a in ax: a.legend(); a.set_xlabel("t [s]")
 plt.show()""",
 ]),
