@@ -29,8 +29,17 @@ def run_metrics(cfg, b, traj):
     p = b.params
     e0 = np.asarray(p.q0) - np.asarray(R.derivatives(p.ref, np.asarray(0.0, p.q0.dtype))[0])
     d_lo, d_hi = (np.asarray(x) for x in _ppf.bounds_from_initial_error(p.ppf, e0))
-    return _metrics.compute(traj, b.theta, b.scenario.steps * b.scenario.dt, b.Tf_bound, d_lo, d_hi, np.asarray(p.ppf.chi_inf),
-                            learns=b.scenario.controller.learns, param_names=b.param_names)
+    scn = b.scenario
+    # the payload change happens only if a control step t_k = k dt (k < steps, in the run's
+    # dtype, as rollout._step compares) reaches payload_time
+    dt_ = np.dtype(b.dtype)
+    last = np.asarray(scn.steps - 1, dt_) * np.asarray(scn.dt, dt_)
+    pt = b.payload_time if b.theta_after is not None and last >= np.asarray(b.payload_time, dt_) else float("inf")
+    met = _metrics.compute(traj, b.theta, scn.steps * scn.dt, b.Tf_bound, d_lo, d_hi, np.asarray(p.ppf.chi_inf),
+                           learns=scn.controller.learns, param_names=b.param_names,
+                           theta_after=b.theta_after, payload_time=pt)
+    met["nominal_model_source"] = _build.nominal_model_source(cfg)[0]
+    return met
 
 
 def trajectory_arrays(b, traj) -> dict:

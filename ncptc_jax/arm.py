@@ -25,9 +25,9 @@ so that p(q, x) = dT/dqd (q, x) = H(q) x, g(q) = dV/dq, and with the Christoffel
 `lagrangian_full_regressor` applies the Euler-Lagrange expression to the kinetic and
 potential feature vectors (T = pi . k, V = pi . u).
 
-Base parameters: Y stacked over random states (one vmapped call); the first independent
-columns in parameter order (unpivoted QR, |R_jj| > rtol max |R_jj|), the others regrouped
-onto them; Y theta = Y_base theta_base exactly.
+Base parameters: Y stacked over random states (one vmapped call); column pivoting with
+rounding-proof ties picks the independent set, the others are regrouped onto it;
+Y theta = Y_base theta_base exactly.
 """
 from __future__ import annotations
 
@@ -258,26 +258,45 @@ def inertial_params(m: mujoco.MjModel) -> np.ndarray:
     return np.asarray(out)
 
 
+def _pivoted_independent_columns(W, rtol, tie=1e-6):
+    """Greedy column pivoting (modified Gram-Schmidt, as column-pivoted QR): repeatedly take
+    the column with the largest residual norm, until the largest is below rtol times the
+    first. Norms within a relative `tie` of the largest count as equal and the lowest
+    index wins, so the choice does not turn on rounding (LAPACK's pivoting did: two exact
+    implementations of the same regressor picked different sets)."""
+    R = np.array(W, dtype=float)
+    norms = np.linalg.norm(R, axis=0)
+    first = norms.max()
+    chosen = []
+    free = np.ones(R.shape[1], bool)
+    while free.any():
+        nr = np.where(free, np.linalg.norm(R, axis=0), -1.0)
+        top = nr.max()
+        if top <= rtol * first:
+            break
+        j = int(np.flatnonzero(nr >= top * (1.0 - tie))[0])
+        chosen.append(j)
+        free[j] = False
+        u = R[:, j] / np.linalg.norm(R[:, j])
+        R -= np.outer(u, u @ R)
+        R[:, j] = 0.0
+    return np.asarray(chosen, dtype=np.int64)
+
+
 def base_parameters(full_regressor, m_full, n, rng, samples=60, rtol=1e-8):
     """(idx, map) of the base parameters from the regressor stacked over `samples` random
     states (one vmapped, compiled call).
 
-    The base set is the first independent columns in the order of theta_full (a column is
-    kept when |R_jj| of the unpivoted QR exceeds rtol max|R_jj|), and each dependent column
-    is regrouped onto them by least squares: W[:, dep] = W[:, idx] K. Unlike column
-    pivoting, whose choice among columns of equal norm turns on rounding (two exact
-    implementations of the same regressor chose different sets), this choice is fixed by
-    the parameter order; the gap is wide (|R_jj| about 1e-14 against 10 on the shipped arms).
+    The base set is chosen by column pivoting (`_pivoted_independent_columns`: the best
+    excited combinations first, as in the identification literature), with ties decided by
+    the parameter order so that it does not depend on rounding; each dependent column is
+    regrouped onto the chosen ones by least squares: W[:, dep] = W[:, idx] K. The gap at the
+    rank is wide on the shipped arms (residual norms about 1e-13 against 1e-1 and more).
     """
-    import scipy.linalg
-
     X = jnp.asarray(rng.uniform(-np.pi, np.pi, (4, samples, n)))
     W = np.asarray(jax.jit(jax.vmap(full_regressor))(*X)).reshape(samples * n, m_full)
-    R = scipy.linalg.qr(W, mode="r")[0]
-    d = np.abs(np.diag(R))
-    keep = d > rtol * d.max()
-    idx = np.where(keep)[0]
-    dep = np.where(~keep)[0]
+    idx = _pivoted_independent_columns(W, rtol)
+    dep = np.setdiff1d(np.arange(m_full), idx)
     r = len(idx)
     K = np.linalg.lstsq(W[:, idx], W[:, dep], rcond=None)[0] if len(dep) else np.zeros((r, 0))
     M = np.zeros((r, m_full))

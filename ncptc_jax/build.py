@@ -32,13 +32,61 @@ class Built(NamedTuple):
     param_names: tuple
     dtype: Any
     Tf_bound: float
+    # the payload fault (faults.payload_time / payload_scale): the true parameters in force
+    # from payload_time on, theta * payload_scale ((m,) float64), and that time; None and
+    # inf where the parameters never change. For an MJCF arm theta are its base parameters,
+    # linear in the masses, first mass moments, inertias and damping that the payload
+    # scales (plants.scale_payload), so they scale by the same factor.
+    theta_after: Any = None
+    payload_time: float = math.inf
+
+
+X64_TRUE = ("1", "true", "t", "yes", "y", "on")
+
+
+def env_x64() -> bool:
+    """True if the environment variable JAX_ENABLE_X64 is set to a true value (1, true, yes,
+    on, t, y; any case)."""
+    import os
+
+    return os.environ.get("JAX_ENABLE_X64", "").strip().lower() in X64_TRUE
+
+
+def resolve_dtype(name: str) -> str:
+    """run.dtype -> "float32" | "float64". "auto" (the default) is float64 when the
+    environment variable JAX_ENABLE_X64 is true (`env_x64`), else float32: one switch,
+    `JAX_ENABLE_X64=1 ncptc run ...`, gives a float64 run. Only the environment variable
+    counts, not jax.config's jax_enable_x64 flag, which a program may flip for its own
+    reasons (the test suite turns it on globally; arm.py uses it locally) without asking for
+    float64 runs. "float32" / "float64" are taken as written, whatever the environment."""
+    if name == "auto":
+        return "float64" if env_x64() else "float32"
+    return name
 
 
 def setup_dtype(cfg) -> Any:
-    if cfg["run"]["dtype"] == "float64":
+    if resolve_dtype(cfg["run"]["dtype"]) == "float64":
         jax.config.update("jax_enable_x64", True)
         return jnp.float64
     return jnp.float32
+
+
+NOMINAL_FROM_CONFIG = "config"
+NOMINAL_FROM_PLANT = "true_plant_parameters_1_sig_fig"
+
+
+def nominal_model_source(cfg) -> tuple[str, str]:
+    """Where the controllers' nominal model (`nominal_scale`: the model-based baselines'
+    feed-forward, the Gamma scaling and projection box of the learning ones) comes from:
+    (key for metrics.json, one line for the command line). "config" when
+    controller.theta_nominal is given; else "true_plant_parameters_1_sig_fig": the true
+    parameters of the [arm] rounded to one significant figure, so that editing [arm] changes
+    the controllers' model too."""
+    nom = cfg["controller"]["theta_nominal"]
+    if nom is not None and len(nom):
+        return NOMINAL_FROM_CONFIG, "controller.theta_nominal: from the config"
+    return NOMINAL_FROM_PLANT, ("controller.theta_nominal: defaults to the true plant parameters rounded to one "
+                                "significant figure (set controller.theta_nominal to decouple)")
 
 
 def make_arm(cfg):
@@ -225,4 +273,10 @@ def build(cfg, controller: str | None = None) -> Built:
         T_e = float(cfg["learning"]["T_e"]) if cfg["learning"]["T_e"] is not None else float("nan")
         Tf_bound = Ts + Tc + T_e
     names = getattr(arm, "param_names", tuple(f"theta{i + 1}" for i in range(arm.m)))
-    return Built(scn, params, arm, np.asarray(theta_true), names, dtype, Tf_bound)
+    # the payload change as the rollout makes it: plant_params_after = theta * payload_scale
+    # for the closed-form plant, none for MJX (config: payload changes need the closed form)
+    pt, ps = float(fc["payload_time"]), float(fc["payload_scale"])
+    changes = cfg["plant"]["kind"] == "closed_form" and math.isfinite(pt) and ps != 1.0
+    theta_after = np.asarray(theta_true, dtype=np.float64) * ps if changes else None
+    return Built(scn, params, arm, np.asarray(theta_true), names, dtype, Tf_bound, theta_after,
+                 pt if changes else math.inf)

@@ -4,6 +4,9 @@ Config errors print one line `config error: FIELD: message` and exit with code 2
 anything is compiled (an unknown --controller / --controllers name included); config
 warnings (values without effect) print `warning: FIELD: message` on stderr. Results are
 written atomically; a diverged run still writes its metrics (`diverged`, `divergence_time`).
+`run` and `compare` print one line saying where the controllers' nominal model comes from
+(controller.theta_nominal, or the [arm]'s true parameters to one significant figure), also
+recorded as `nominal_model_source` in metrics.json / comparison.json.
 """
 from __future__ import annotations
 
@@ -47,10 +50,21 @@ def cmd_validate(args):
     return 0
 
 
+def _nominal_line(cfg):
+    """Print where the controllers' nominal model comes from (one line on stdout); return
+    the key that metrics.json records as `nominal_model_source`."""
+    from .build import nominal_model_source
+
+    key, line = nominal_model_source(cfg)
+    print(line)
+    return key
+
+
 def cmd_run(args):
     if args.controller is not None:
         _check_controllers([args.controller])
     cfg = _load(args.config)
+    _nominal_line(cfg)
     from . import api
     from .figures import run_figures
     from .io import atomic_write_json
@@ -77,6 +91,7 @@ def cmd_run(args):
 def cmd_compare(args):
     names = None if args.controllers is None else _check_controllers([x.strip() for x in args.controllers.split(",")])
     cfg = _load(args.config)
+    nominal = _nominal_line(cfg)
     from . import api
     from .compare import markdown_table
     from .figures import comparison_figures
@@ -97,7 +112,8 @@ def cmd_compare(args):
               f"param_err={met['param_error_final']}{div}")
     comparison_figures(runs, out / "figures")
     atomic_write_text(out / "comparison.md", markdown_table(results))
-    atomic_write_json(out / "comparison.json", {"config": cfg["_path"], "warnings": warnings, "controllers": results})
+    atomic_write_json(out / "comparison.json", {"config": cfg["_path"], "warnings": warnings,
+                                                "nominal_model_source": nominal, "controllers": results})
     print(f"-> {out}/comparison.json")
     return 0
 

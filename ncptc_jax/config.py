@@ -54,7 +54,9 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "run": {
         "dt": ("float", 0.001, _rng(1e-5, 0.1)),
         "horizon": ("float", REQUIRED, _rng(0.0, 600.0, True)),
-        "dtype": ("str", "float32", ("float32", "float64")),
+        # "auto": float64 if the environment variable JAX_ENABLE_X64 is true, else float32
+        # (build.setup_dtype); "float32" / "float64" as written.
+        "dtype": ("str", "auto", ("auto", "float32", "float64")),
         "record_every": ("int", 1, _rng(1, 10_000)),
         "seed": ("int", 0, _rng(0, 2**31 - 1)),
         "unroll": ("int", 1, _rng(1, 64)),

@@ -48,32 +48,62 @@ def param_scale(theta):
     """(m,) scale s_i of each parameter for its relative error: s_i = max(|theta_i|,
     1e-3 max_j |theta_j|), so a parameter that is (near) 0 is measured against 1e-3 of the
     largest one instead of dividing by ~0. If every theta_j is 0 the scale is 1 (absolute
-    error)."""
+    error). theta may also be (T, m) (`theta_in_force`): the scale of each row."""
     a = np.abs(np.asarray(theta, dtype=np.float64))
-    top = float(a.max()) if a.size else 0.0
-    if not top > 0:
+    if a.shape[-1] == 0:
         return np.ones_like(a)
-    return np.maximum(a, PARAM_SCALE_FLOOR * top)
+    top = a.max(axis=-1, keepdims=True)
+    return np.where(top > 0, np.maximum(a, PARAM_SCALE_FLOOR * top), 1.0)
+
+
+def theta_in_force(t, theta, theta_after=None, payload_time=math.inf):
+    """(T, m) the true parameters in force at each recorded time t: theta before
+    payload_time, theta_after from it on (the payload fault: the rollout steps the plant
+    with plant_params_after once t >= faults.payload_time; the comparison is made in t's
+    dtype, as there). theta_after None or payload_time inf: theta throughout."""
+    t = np.asarray(t)
+    theta = np.asarray(theta, dtype=np.float64)
+    out = np.broadcast_to(theta, (len(t),) + theta.shape).copy()
+    if theta_after is not None and payload_time is not None and math.isfinite(float(payload_time)):
+        after = t >= np.asarray(payload_time, dtype=t.dtype if t.dtype.kind == "f" else np.float64)
+        out[after] = np.asarray(theta_after, dtype=np.float64)
+    return out
 
 
 def param_relative_errors(theta_hat, theta):
-    """(T, m) |theta_hat_i - theta_i| / s_i (s_i: `param_scale`); inf where not finite."""
-    rel = np.abs(np.asarray(theta_hat, dtype=np.float64) - np.asarray(theta, dtype=np.float64)[None]) \
-        / param_scale(theta)[None]
+    """(T, m) |theta_hat_i - theta_i| / s_i (s_i: `param_scale`); inf where not finite.
+    theta: (m,), or (T, m) for the parameters in force at each sample (`theta_in_force`)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    if theta.ndim == 1:
+        theta = theta[None]
+    rel = np.abs(np.asarray(theta_hat, dtype=np.float64) - theta) / param_scale(theta)
     return np.where(np.isfinite(rel), rel, np.inf)
 
 
-def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, param_names=None):
+def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, param_names=None,
+            theta_after=None, payload_time=math.inf):
     """metrics.json content. traj: a Trajectory of numpy arrays (single run); horizon:
     steps * dt [s] (the streaming integrals cover every step, whatever was recorded);
     Tf_bound: NCLPTC's T_s + T_c + T_e, or None where there is no such bound (build.build);
-    param_names: (m,) names of the parameters (Built.param_names), else theta1..theta_m.
+    param_names: (m,) names of the parameters (Built.param_names), else theta1..theta_m;
+    theta_after, payload_time: the payload fault (Built.theta_after, Built.payload_time):
+    the true parameters from payload_time on (None / inf: no change).
+
+    payload_change_time: payload_time if the parameters change within the horizon (at a
+    control step t < horizon), else None.
 
     A run diverged when any step had a non-finite q, qd or tau: `diverged` is then true and
     `divergence_time` the time of the first such step (else null); every value that is not
     finite is None (null in JSON).
 
-    Parameter identification (learning controllers; None otherwise), on the recorded samples:
+    Parameter identification (learning controllers; None otherwise), on the recorded samples.
+    theta below is theta_in_force(t): at each sample the true parameters in force at that
+    time (`theta_in_force`: theta before a payload change, theta * payload_scale after), so
+    an estimate that has tracked the new payload has error ~0, and the times below are the
+    times after which the error against the parameters in force stays small (None if it
+    does not end small);
+      theta_in_force_final: (m,) the parameters in force at the last sample, the ones the
+        final errors are taken against;
       param_error_final, param_time_5pct: ||theta_hat - theta|| / ||theta|| at the end, and
         the time after which it stays < 5 % (dominated by the largest parameter);
       param_error_per_param_final: (m,) |theta_hat_i - theta_i| / s_i at the end, with
@@ -104,13 +134,20 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, pa
         "nonfinite_steps": int(m.nonfinite),
         "final_abs_error": _finite_list(np.abs(e[-1])),
     }
+    # the rollout's steps are at t = k dt < horizon: a change at payload_time >= horizon never happens
+    changes = theta_after is not None and payload_time is not None and math.isfinite(float(payload_time)) \
+        and float(payload_time) < horizon * (1 - 1e-9)
+    out["payload_change_time"] = float(payload_time) if changes else None
     th = np.asarray(r.theta_hat)
+    theta = np.asarray(theta, dtype=np.float64)
     if learns and th.shape[-1] == len(theta):
-        ratio = np.linalg.norm(th - theta[None], axis=1) / np.linalg.norm(theta)
+        th_t = theta_in_force(t, theta, theta_after if changes else None, payload_time if changes else math.inf)
+        out["theta_in_force_final"] = _finite_list(th_t[-1]) if len(t) else None
+        ratio = np.linalg.norm(th - th_t, axis=1) / np.linalg.norm(th_t, axis=1)
         ratio = np.where(np.isfinite(ratio), ratio, np.inf)
         out["param_error_final"] = float(ratio[-1]) if np.isfinite(ratio[-1]) else None
         out["param_time_5pct"] = time_below(t, ratio, 0.05)
-        rel = param_relative_errors(th, theta)  # (T, m), inf where not finite
+        rel = param_relative_errors(th, th_t)  # (T, m), inf where not finite
         final = rel[-1]
         out["param_error_per_param_final"] = _finite_list(final)
         worst = int(np.argmax(final)) if final.size else None
@@ -121,7 +158,7 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, pa
         out["param_worst_name"] = str(names[worst]) if ok else None
         out["param_time_5pct_all"] = time_below(t, rel.max(axis=1), 0.05) if final.size else None
     else:
-        for k in ("param_error_final", "param_time_5pct", "param_error_per_param_final", "param_error_worst_final",
-                  "param_worst_name", "param_time_5pct_all"):
+        for k in ("theta_in_force_final", "param_error_final", "param_time_5pct", "param_error_per_param_final",
+                  "param_error_worst_final", "param_worst_name", "param_time_5pct_all"):
             out[k] = None
     return out
