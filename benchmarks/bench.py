@@ -193,14 +193,12 @@ def nlink_part(quick):
     the previous (Lagrangian) one, MuJoCo's C mj_inverse and Pinocchio's
     computeJointTorqueRegressor (if `pin` is installed), all in this process; one full
     NCLPTC control step through the real-time wrapper against MuJoCo's C engine (median,
-    p99); the compile time of a rollout. Runs with synchronous CPU dispatch."""
+    p99); the compile time of a rollout. `main` makes CPU dispatch synchronous for it."""
     import mujoco
 
     from ncptc_jax import realtime as RT
     from ncptc_jax.arm import MODELS, load_arm
 
-    prev = jax.config.read("jax_cpu_enable_async_dispatch")
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
     reps = 300 if quick else 2000
     try:
         import pinocchio as pin
@@ -266,7 +264,6 @@ def nlink_part(quick):
         rows.append(row)
         print("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()),
               flush=True)
-    jax.config.update("jax_cpu_enable_async_dispatch", prev)
     return rows
 
 
@@ -306,6 +303,10 @@ def ablation(batch, steps, unrolls=(1, 4)):
 
 def main(args):
     out = Path(args.out)
+    if "nlink" in ((getattr(args, "parts", None) or "")):
+        # latency figures: each call on the calling thread; this must be set before the
+        # CPU client exists (before jax.devices()), later it has no effect
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
     quick = args.quick

@@ -127,7 +127,7 @@ def cmd_realtime(args):
     if args.controller is not None:
         _check_controllers([args.controller])
     cfg = _load(args.config)
-    if "jax" not in sys.modules and "XLA_FLAGS" not in os.environ:
+    if "XLA_FLAGS" not in os.environ:  # read when the CPU client starts (no computation has run yet)
         from .realtime import single_thread_cpu_flags
 
         os.environ["XLA_FLAGS"] = single_thread_cpu_flags()

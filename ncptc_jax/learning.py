@@ -183,7 +183,7 @@ def scaled_data_matrix(Gamma, Theta_bar):
 
 
 def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, block_steps: int,
-                    freeze: str, monitor: bool = True, eigh: str = "jacobi", refresh: str = "step",
+                    freeze: str, monitor: bool = True, eigh: str = "auto", refresh: str = "step",
                     step_eigh: str = "lapack") -> ExcitationState:
     """Accumulate the window, then freeze per eq. (25) ('fixed': Theta_bar = Theta(t) for
     t < T_e) or by data ('best': keep the window with the largest lambda_min so far).
@@ -210,7 +210,12 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     cur_T, cur_N = ex.cur_T + dT, ex.cur_N + dN
     count = ex.count + 1
     wrap = count >= block_steps
-    lam = lambda M: lambda_min_normalised(M, g.theta_scale, eigh)
+    # the monitor's solver: the fused Jacobi sweeps for small m, LAPACK for large m (the
+    # sweeps cost milliseconds at m = 55); inside the cond it cannot run concurrently with
+    # the learning step's LAPACK call, which depends on the cond's outputs (two concurrent
+    # LAPACK eigensolves deadlocked jaxlib 0.10.2's CPU runtime, linalg.eigvalsh_min)
+    mon = ("jacobi" if Wf.shape[-1] <= 16 else "lapack") if eigh == "auto" else eigh
+    lam = lambda M: lambda_min_normalised(M, g.theta_scale, mon)
     if freeze not in ("fixed", "best"):
         raise ValueError(f"freeze must be 'fixed' or 'best', got {freeze!r}")
     if refresh not in ("step", "block"):

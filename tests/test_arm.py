@@ -224,3 +224,25 @@ def test_tree_model_base_parameters_and_float32():
         Y32 = a.regressor(*(jnp.asarray(x, jnp.float32) for x in (q, qd, qd, acc)))
         assert Y32.dtype == jnp.float32
         np.testing.assert_allclose(np.asarray(Y32, float) @ a.theta_base, tau, rtol=2e-4, atol=2e-4)
+
+
+def test_six_joint_closed_loop_short_run():
+    """A short NCLPTC run on the 6-joint arm (closed-form plant from the same MJCF, the
+    recursions above; the MJX plant equals it to 1.8e-14 rad in float64): inside the bounds,
+    finite, the estimate moving towards the base parameters."""
+    import copy
+
+    from ncptc_jax import config as C
+    from ncptc_jax.api import run_metrics, simulate
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    cfg = copy.deepcopy(C.load(root / "configs" / "vp6242_tracking.toml"))
+    cfg["run"]["horizon"] = 0.3
+    cfg["run"]["record_every"] = 10
+    cfg["learning"]["T_e"] = 0.3
+    cfg["plant"]["kind"] = "closed_form"
+    b, traj, _ = simulate(cfg)
+    met = run_metrics(cfg, b, traj)
+    assert met["ppb_violations"] == 0 and not met["diverged"]
+    err0 = np.linalg.norm(np.asarray(traj.record.theta_hat[0]) - b.theta) / np.linalg.norm(b.theta)
+    assert met["param_error_final"] < 0.9 * err0

@@ -99,3 +99,15 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
 from pathlib import Path  # noqa: E402
 
 RT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "case1_regulation.toml"
+
+
+def test_driver_examples_in_the_docs_run(monkeypatch):
+    """The libfranka-style and ros2_control-style sketches of docs/realtime.md run as written."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(root)
+    blocks = re.findall(r"```python\n(.*?)```", (root / "docs" / "realtime.md").read_text(), re.S)
+    assert len(blocks) == 2
+    for code in blocks:
+        exec(compile(code, "docs/realtime.md", "exec"), {})
