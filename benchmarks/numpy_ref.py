@@ -120,7 +120,7 @@ def run(g, theta, q0, qd0, ref, dt, steps):
 
 
 def regressor(q, qd, v, a):
-    """The 2-link Y(q, qd, v, a) (spec §1), plain NumPy."""
+    """The 2-link Y(q, qd, v, a) (docs/method.md §1), plain NumPy."""
     c2, s2 = math.cos(q[1]), math.sin(q[1])
     c1, c12 = math.cos(q[0]), math.cos(q[0] + q[1])
     return np.array([

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 def safe_pow_abs(x, p, tiny=1e-30):
     """|x|**p computed as exp(p ln|x|), with |0|**p := 1 when p == 0 limit is taken.
 
-    Used for the variable exponent of the NFPTSM (spec §4), where p(x) -> 0 as x -> 0
+    Used for the variable exponent of the NFPTSM (docs/method.md §5), where p(x) -> 0 as x -> 0
     and |x|**p(x) -> 1. Values and gradients are finite at x = 0.
     x, p: broadcastable arrays.
     """

@@ -1,4 +1,4 @@
-"""The NCLPTC control law (paper eq. 35, corrected as in spec §5).
+"""The NCLPTC control law (paper eq. 35, corrected as in docs/method.md §6).
 
 tau = Y theta_hat - (kappa(s) + k0) Lambda sigma - K_r sat(sigma / delta_r),   then clip to tau_max,
 
@@ -6,10 +6,10 @@ kappa_i(s) = pi/(2 eta Tc) (V_i^{-eta/2} + V_i^{eta/2}),  V_i = s_i^2 / (2 Gamma
 
 Departures from the printed law, each a named gain (0 / inf recovers the paper):
   * the feedback acts on sigma = qd - qd_r with a known diagonal inertia Lambda (joint
-    space, the paper's gamma1 M s = H sigma), not on s (spec §5);
-  * kappa is capped at kappa_cap / dt (sampled-data stability, spec §5);
-  * k0 >= 0 is a constant damping floor added to kappa (spec §11);
-  * the robust term's boundary layer is in sigma, not s (spec §11).
+    space, the paper's gamma1 M s = H sigma), not on s (docs/method.md §12.1);
+  * kappa is capped at kappa_cap / dt (sampled-data stability, docs/method.md §12.3);
+  * k0 >= 0 is a constant damping floor added to kappa (docs/method.md §12.4);
+  * the robust term's boundary layer is in sigma, not s (docs/method.md §12.5).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Filtered regression without acceleration, excitation matrix, interval-excitation
-freezing (paper eqs. 20-26, spec §6) and the composite learning law with projection
-(eq. 27, corrected as in spec §7).
+freezing (paper eqs. 20-26, docs/method.md §7-§8) and the composite learning law with projection
+(eq. 27, corrected as in docs/method.md §9).
 
 Discrete-time formulation (dt fixed):
   * filters x_f' = a (x - x_f) are advanced with the zero-order-hold exact factor
@@ -10,7 +10,7 @@ Discrete-time formulation (dt fixed):
     instead of t_d/dt (m^2 + m). Exact while t < t_d (the window is then [0, t]); after
     that the window covers between (K-1) B and K B steps (length in [t_d - t_d/K, t_d]);
   * lambda_min is taken of the parameter-normalised matrix D Theta D, D = diag(theta_scale)
-    (spec §11: the raw lambda_min is a units effect), and compared with sigma there.
+    (docs/method.md §12.13: the raw lambda_min is a units effect), and compared with sigma there.
 """
 from __future__ import annotations
 
@@ -96,7 +96,7 @@ class ExcitationState(NamedTuple):
 
 def split_regressor(arm, q, qd):
     """(Y1, Y2), each (n, m), with Y1 theta = H(q) qd and Y2 theta = -C^T qd + F qd + g,
-    so that Y(q, qd, qd, qdd) theta = d/dt[Y1 theta] + Y2 theta (spec §6).
+    so that Y(q, qd, qd, qdd) theta = d/dt[Y1 theta] + Y2 theta (docs/method.md §7).
 
     Derived from any regressor: Y1 = Y(q,0,0,qd) - Y(q,0,0,0); H_dot qd is the jvp of
     Y1(., qd) along qd; Y2 = Y(q,qd,qd,0) - H_dot qd. An arm may provide a cheaper
@@ -115,7 +115,7 @@ def split_regressor(arm, q, qd):
 
 
 def filter_init(arm, q0, qd0):
-    """Y1f(0) = Y1(0), Y2f(0) = 0, tau_f(0) = 0 (spec §6)."""
+    """Y1f(0) = Y1(0), Y2f(0) = 0, tau_f(0) = 0 (docs/method.md §7)."""
     Y1, Y2 = split_regressor(arm, q0, qd0)
     z = jnp.zeros((arm.n,), dtype=Y1.dtype)
     return FilterState(Y1, jnp.zeros_like(Y1), z, Y1, Y2, z, jnp.asarray(False))
@@ -292,7 +292,7 @@ def epsilon_gain(g: LearningGains, eps):
 
 
 def project(g: LearningGains, theta_hat):
-    """Proj onto the box [lower, upper] (applied after the discrete update, spec §7)."""
+    """Proj onto the box [lower, upper] (applied after the discrete update, docs/method.md §9)."""
     return jnp.clip(theta_hat, g.lower, g.upper)
 
 
@@ -385,14 +385,14 @@ def implicit_data_step(Gamma, Theta_bar, c, v1, n, quadratic=True, eigh="lapack"
 
 def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt, step: str = "implicit",
                      eigh: str = "lapack", cache=None):
-    """One step of the composite learning law (27), corrected sign (spec §7):
+    """One step of the composite learning law (27), corrected sign (docs/method.md §9):
 
     theta_hat' = Gamma [ c_eps kappa_eps Theta_bar^T Gamma eps - Y^T sigma ],  eps = N_bar - Theta_bar theta_hat,
 
     with c_eps = g.eps_gain (1 in the paper).
 
     step='explicit': forward Euler of the law as printed.
-    step='implicit': backward Euler in the eps term (departure, spec §11):
+    step='implicit': backward Euler in the eps term (departure, docs/method.md §12.10):
         (I + dt k A) theta+ = theta + dt Gamma (k Theta_bar^T Gamma N_bar - Y^T sigma),  k = c_eps kappa_eps,
         A = Gamma Theta_bar^T Gamma Theta_bar.
       Since Theta_bar is symmetric and Gamma diagonal, A = G^1/2 S^2 G^-1/2 with the symmetric

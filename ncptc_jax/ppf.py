@@ -1,5 +1,5 @@
 """Prescribed performance: the predefined-time PPF (paper eq. 3) and the asymmetric
-error transform (eqs. 6-13, with the bounds of eq. 9 corrected as in spec §3).
+error transform (eqs. 6-13, with the bounds of eq. 9 corrected as in docs/method.md §3).
 
 All functions are pure, jittable and act per joint on (n,) arrays.
 """
@@ -101,7 +101,7 @@ def transform(p: PPFParams, d_lo, d_hi, t, e, clamp_frac=1e-6):
 
     rho is clamped to [d_lo + c, d_hi - c] with c = clamp_frac (d_hi - d_lo) before the
     logs, so the arithmetic is always finite; the true margin and an `inside` flag are
-    returned so that violations are reported, never hidden (spec §3). NaN errors count as
+    returned so that violations are reported, never hidden (docs/method.md §4). NaN errors count as
     outside.
     """
     c, cd = chi(p, t)

@@ -36,7 +36,7 @@ class StepReference(NamedTuple):
 
 class CircleReference(NamedTuple):
     """Case 2 (paper eq. 50, corrected): a Cartesian circle x_d(t) mapped to joint space by
-    the exact 2-link inverse kinematics (spec §2).
+    the exact 2-link inverse kinematics (docs/method.md §2).
 
     center: (2,) [m];  radius: scalar [m];  omega: scalar [rad/s];  phase: scalar [rad];
     l1, l2: link lengths [m];  elbow: +1 or -1 (sign of q2).

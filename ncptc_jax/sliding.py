@@ -1,4 +1,4 @@
-"""The nonsingular predefined-time sliding variable NFPTSM (paper eq. 28, spec §4).
+"""The nonsingular predefined-time sliding variable NFPTSM (paper eq. 28, docs/method.md §5).
 
 phi(zeta) = (omega k / T_s) |zeta|^{p(zeta)} sw(zeta / delta),  p = lam zeta^2 / (1 + mu zeta^2),
 with sw = sat or tanh in place of sgn (Remark 7). In joint space
@@ -37,7 +37,7 @@ def iota(lam, mu):
 
 
 def omega_bound(k, lam, mu):
-    """Smallest omega for T_s-convergence on s = 0 (Remark 6, typos corrected, spec §4):
+    """Smallest omega for T_s-convergence on s = 0 (Remark 6, typos corrected, docs/method.md §5):
     omega >= 1/(k (iota - 1)) + e^{lam/(2e)} / k."""
     return 1.0 / (k * (iota(lam, mu) - 1.0)) + jnp.exp(lam / (2.0 * math.e)) / k
 

@@ -1,4 +1,4 @@
-"""The paper's 2-link arm in a vertical plane, in closed form (spec §1, paper eqs. 1-2).
+"""The paper's 2-link arm in a vertical plane, in closed form (docs/method.md §1, paper eqs. 1-2).
 
 theta = [th1..th7]: th1 = m1 lc1^2 + I1 + m2 (l1^2 + lc2^2) + I2, th2 = m2 l1 lc2,
 th3 = m2 lc2^2 + I2, th4 = (m1 lc1 + m2 l1) g, th5 = m2 lc2 g, th6 = f1, th7 = f2.
@@ -64,7 +64,7 @@ def gravity(theta, q):
 
 
 def regressor(q, qd, v, a):
-    """Y(q, qd, v, a), (2, 7): Y theta = H a + C(q, qd) v + F qd + g (spec §1)."""
+    """Y(q, qd, v, a), (2, 7): Y theta = H a + C(q, qd) v + F qd + g (docs/method.md §1)."""
     c2, s2 = jnp.cos(q[1]), jnp.sin(q[1])
     c1, c12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
     z = 0.0 * c2

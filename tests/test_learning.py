@@ -68,7 +68,7 @@ def test_projection_box():
 
 
 def test_filtered_identity_along_closed_loop():
-    """tau_f = W_f theta along a closed-loop trajectory (spec §6), and Theta theta = N."""
+    """tau_f = W_f theta along a closed-loop trajectory (docs/method.md §7-§8), and Theta theta = N."""
     cfg = short_config(horizon=0.5, **{"run.dtype": "float64"})
     from ncptc_jax import build, rollout as RO
 

@@ -37,7 +37,7 @@ def test_gains_are_traced_no_recompile():
 
 
 def test_lyapunov_decreases_with_true_model():
-    """With theta_hat = theta and learning off, V1 = 1/2 sigma^T H sigma decreases (spec §5)."""
+    """With theta_hat = theta and learning off, V1 = 1/2 sigma^T H sigma decreases (docs/method.md §6)."""
     cfg = short_config(horizon=0.99, **{"learning.learn": False, "run.dtype": "float64"})
     b = build.build(cfg)
     p = b.params._replace(gains=b.params.gains._replace(theta_hat0=jnp.asarray(b.theta)))

@@ -1,4 +1,4 @@
-"""Gradient-based gain tuning through batched rollouts (spec §10), for NCLPTC and for
+"""Gradient-based gain tuning through batched rollouts (docs/method.md §13), for NCLPTC and for
 every baseline.
 
 Decision variables u (unconstrained: a pytree of scalars, or of (n,) leaves for k, mu, lam,
