@@ -143,12 +143,12 @@ def cmd_realtime(args):
     name = args.controller or cfg["controller"]["name"]
     warnings = _warn(cfg, [name])
     rt = RT.RealTimeController(cfg, name).configure()
-    rec = RT.run_loop(rt, args.seconds, paced=not args.unpaced)
+    rec = RT.run_loop(rt, args.seconds, paced=not args.unpaced, spin_us=args.spin_us)
     st = rt.stats()
     dev = jax.devices()[0]
     lat = {**st, "controller": name, "config": cfg["_path"], "paced": not args.unpaced, "compile_s": rt.compile_s,
            "device": f"{dev.platform}: {dev.device_kind}", "host": platform.processor() or platform.machine(),
-           "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
+           "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "spin_us": args.spin_us,
            "late_start_p99_us": float(np.percentile(rec["late_us"], 99)) if not args.unpaced else None}
     met, _ = RT.loop_metrics(rt, rec)
     met.update(controller=name, warnings=warnings, plant="mujoco C mj_step (realtime loop)")
@@ -199,6 +199,8 @@ def main(argv=None):
     p.add_argument("--out", default="out/realtime")
     p.add_argument("--controller", default=None)
     p.add_argument("--unpaced", action="store_true", help="as fast as possible (no wall-clock pacing)")
+    p.add_argument("--spin-us", type=float, default=200.0,
+                   help="busy-wait this long before each period instead of sleeping (>= the period: never sleep)")
     p.set_defaults(fn=cmd_realtime)
     p = sub.add_parser("tune", help="tune gains by gradients through batched rollouts")
     p.add_argument("config")
