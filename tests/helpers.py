@@ -1,7 +1,11 @@
-"""Shared test helpers: small configs built from the shipped ones."""
+"""Shared test helpers: small configs built from the shipped ones, a stub trajectory."""
 import copy
+import math
 import pathlib
 import tomllib
+from types import SimpleNamespace
+
+import numpy as np
 
 from ncptc_jax.config import validate
 
@@ -24,3 +28,14 @@ def short_config(name="case1_regulation", horizon=1.0, **overrides):
     cfg = validate(raw)
     cfg["_path"] = name
     return cfg
+
+
+def stub_trajectory(t, theta_hat, n=2):
+    """A minimal single-run Trajectory stand-in for metrics.compute (numpy only)."""
+    T = len(t)
+    z = np.zeros((T, n))
+    rec = SimpleNamespace(t=np.asarray(t), q=z, q_d=z, theta_hat=np.asarray(theta_hat), lambda_min=np.zeros(T))
+    met = SimpleNamespace(nonfinite=0, first_nonfinite=math.inf, violations=0, first_violation=math.inf,
+                          min_margin=0.1, ise=np.zeros(n), iae=np.zeros(n), ie_time=0.2, tau_peak=np.zeros(n),
+                          tau_tv=np.zeros(n), effort=np.zeros(n))
+    return SimpleNamespace(record=rec, metrics=met)

@@ -2,7 +2,6 @@
 comparison columns, Tf_bound only where it holds (build.build) and the float32 IK clamp
 (references.two_link_ik). Issue 15."""
 import math
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -12,18 +11,10 @@ import pytest
 from ncptc_jax import api, build, compare, figures, metrics
 from ncptc_jax import references as R
 
-from helpers import short_config
+from helpers import short_config, stub_trajectory
 
 
-def _traj(t, theta_hat, n=2):
-    """A minimal single-run Trajectory stand-in for metrics.compute (numpy only)."""
-    T = len(t)
-    z = np.zeros((T, n))
-    rec = SimpleNamespace(t=np.asarray(t), q=z, q_d=z, theta_hat=np.asarray(theta_hat), lambda_min=np.zeros(T))
-    met = SimpleNamespace(nonfinite=0, first_nonfinite=math.inf, violations=0, first_violation=math.inf,
-                          min_margin=0.1, ise=np.zeros(n), iae=np.zeros(n), ie_time=0.2, tau_peak=np.zeros(n),
-                          tau_tv=np.zeros(n), effort=np.zeros(n))
-    return SimpleNamespace(record=rec, metrics=met)
+_traj = stub_trajectory
 
 
 def _compute(traj, theta, **kw):

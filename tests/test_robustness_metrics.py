@@ -6,7 +6,6 @@ import copy
 import json
 import math
 import tomllib
-from types import SimpleNamespace
 
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +14,7 @@ import pytest
 from ncptc_jax import build, cli, metrics
 from ncptc_jax.config import SCHEMA, load, validate
 
-from helpers import ROOT, raw_config, short_config
+from helpers import ROOT, raw_config, short_config, stub_trajectory
 
 PAYLOAD1 = ROOT / "configs" / "faults" / "case1_payload.toml"
 DEFAULT_LINE = ("controller.theta_nominal: defaults to the true plant parameters rounded to one significant "
@@ -23,15 +22,7 @@ DEFAULT_LINE = ("controller.theta_nominal: defaults to the true plant parameters
 CONFIG_LINE = "controller.theta_nominal: from the config"
 
 
-def _traj(t, theta_hat, n=2):
-    """A minimal single-run Trajectory stand-in for metrics.compute (numpy only)."""
-    T = len(t)
-    z = np.zeros((T, n))
-    rec = SimpleNamespace(t=np.asarray(t), q=z, q_d=z, theta_hat=np.asarray(theta_hat), lambda_min=np.zeros(T))
-    met = SimpleNamespace(nonfinite=0, first_nonfinite=math.inf, violations=0, first_violation=math.inf,
-                          min_margin=0.1, ise=np.zeros(n), iae=np.zeros(n), ie_time=0.2, tau_peak=np.zeros(n),
-                          tau_tv=np.zeros(n), effort=np.zeros(n))
-    return SimpleNamespace(record=rec, metrics=met)
+_traj = stub_trajectory
 
 
 def _compute(traj, theta, horizon=1.0, **kw):
