@@ -173,6 +173,16 @@ def nominal_scale(cfg, theta_true, m):
     return np.where(np.abs(scale) > 0, np.abs(scale), 1e-3)
 
 
+def damping_floor(cfg, n):
+    """(n,) the damping floor k0 in use: nclptc.k0 capped per period, min(k0, k0_dt_max /
+    run.dt) (a named departure, docs/method.md §12.4): at the shipped 1 ms, k0 = 100 s^-1 is
+    k0 dt = 0.1 exactly and unchanged; at 5 ms it becomes 20 s^-1 instead of k0 dt = 0.5,
+    which diverged within 85 ms on Case 1."""
+    nc = cfg["nclptc"]
+    k0 = np.broadcast_to(np.asarray(nc["k0"] if nc["k0"] is not None else 100.0, float), (n,))
+    return np.minimum(k0, nc["k0_dt_max"] / cfg["run"]["dt"])
+
+
 def make_controller(name, cfg, arm, theta_true, dtype):
     """(controller, gains) for one of CONTROLLERS; ConfigError for any other name."""
     check_controller(name)
@@ -189,7 +199,7 @@ def make_controller(name, cfg, arm, theta_true, dtype):
         bound = np.asarray(omega_bound(k, lam, mu))
         omega = np.where(g["omega"] > 0, g["omega"], g["omega_factor"] * bound)
         smc = NFPTSMGains(f(k), f(lam), f(mu), f(omega), f(g["Ts"]), f(g["delta"]))
-        gains = NC.NCLPTCGains(make_ppf(cfg, dtype), smc, f(g["Tc"]), f(g["eta"]), f(g["Gamma_s"]), Lam, f(g["k0"]),
+        gains = NC.NCLPTCGains(make_ppf(cfg, dtype), smc, f(g["Tc"]), f(g["eta"]), f(g["Gamma_s"]), Lam, f(damping_floor(cfg, n)),
                                f(g["K_r"]), f(g["delta_r"]), f(g["kappa_cap"]), tau_max, theta0,
                                learning_gains(cfg, scale, dtype, m))
         ctrl = NC.NCLPTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], switch=g["switch"], learning_step=lc["step"],
@@ -208,7 +218,7 @@ def make_controller(name, cfg, arm, theta_true, dtype):
         return B.FTSMPPC(arm, dt), gains
     lg = learning_gains(cfg, scale, dtype, m)
     nc = cfg["nclptc"]
-    k0 = nc["k0"] if nc["k0"] is not None else np.full(n, 100.0)
+    k0 = damping_floor(cfg, n)
     if name == "gclftc":
         g = cfg["gclftc"]
         gains = B.GCLFTCGains(f(g["p"]), f(g["r"]), f(cfg["ftsmc"]["delta"]), f(g["Ka"]), f(g["Kb"]), f(g["k1"]),

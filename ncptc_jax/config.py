@@ -108,6 +108,9 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "Gamma_s": ("vec_n", 1.0, GAIN), "k0": ("vec_n", 100.0, GAIN0),
         "K_r": ("vec_n", 0.0, GAIN0), "delta_r": ("vec_n", 1.0, POS),
         "kappa_cap": ("float", 0.5, _rng(0.0, 2.0, True)),
+        # the damping floor per period: k0 is used as min(k0, k0_dt_max / run.dt), so a
+        # longer period cannot push k0 dt towards the sampled-data limit (README, Robustness)
+        "k0_dt_max": ("float", 0.1, _rng(0.0, 2.0, True)),
     },
     "learning": {
         "Gamma": ("float", REQUIRED, GAIN),
@@ -439,6 +442,12 @@ def config_warnings(cfg: dict, controllers=None) -> list[str]:
                        f"omega_factor x (1/(k(iota-1)) + e^(lam/2e)/k)): the gain omega k / Ts of phi (eq. 28) "
                        f"is then omega_factor x (1/(iota-1) + e^(lam/2e)) / Ts whatever k is; give nclptc.omega "
                        f"to make k count")
+        k0 = np.asarray(g["k0"], float)
+        capped = [i for i in range(cfg["n"]) if k0[i] * cfg["run"]["dt"] > g["k0_dt_max"] * (1 + 1e-12)]
+        if capped:
+            out.append(f"nclptc.k0: capped at nclptc.k0_dt_max / run.dt = {g['k0_dt_max'] / cfg['run']['dt']:g} "
+                       f"1/s on joint(s) {capped} (k0 dt <= {g['k0_dt_max']:g}; the configured {k0.max():g} at "
+                       f"dt = {cfg['run']['dt']:g} s would be k0 dt = {k0.max() * cfg['run']['dt']:g})")
         if not auto and "omega_factor" in raw_nc:
             out.append("nclptc.omega_factor: no effect, nclptc.omega is given for every joint "
                        "(omega_factor scales the automatic omega only)")

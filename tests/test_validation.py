@@ -154,10 +154,25 @@ def test_json_writer_writes_nonfinite_as_null(tmp_path):
 
 
 def _diverging_config(tmp_path):
-    """Case 1 with dt = 0.005: diverges at t = 0.085 s (60 steps over 0.3 s)."""
+    """Case 1 with dt = 0.005 and the damping floor not capped per period (k0 dt = 0.5):
+    diverges at t = 0.085 s (60 steps over 0.3 s)."""
     p = tmp_path / "diverge.toml"
-    p.write_text(_case1_text(**{"dt = 0.001 ": "dt = 0.005 ", "horizon = 7.0": "horizon = 0.3"}))
+    p.write_text(_case1_text(**{"dt = 0.001 ": "dt = 0.005 ", "horizon = 7.0": "horizon = 0.3",
+                                "kappa_cap = 0.5 ": "k0_dt_max = 0.5\nkappa_cap = 0.5 "}))
     return p
+
+
+@pytest.mark.parametrize("dt", [0.002, 0.005])
+def test_longer_periods_do_not_diverge_with_the_floor_capped_per_period(tmp_path, dt):
+    """The same case at 2 and 5 ms with the default k0_dt_max = 0.1 (k0 = 50 and 20 1/s):
+    finite, inside the bounds; the cap is reported as a warning."""
+    p = tmp_path / "long_dt.toml"
+    p.write_text(_case1_text(**{"dt = 0.001 ": f"dt = {dt} ", "horizon = 7.0": "horizon = 1.0"}))
+    out = tmp_path / "r"
+    assert cli.main(["run", str(p), "--out", str(out), "--no-figures"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["diverged"] is False and m["ppb_violations"] == 0
+    assert any(w.startswith("nclptc.k0: capped") for w in m["warnings"])
 
 
 def test_diverging_run_writes_metrics(tmp_path, capsys):
@@ -168,6 +183,7 @@ def test_diverging_run_writes_metrics(tmp_path, capsys):
     assert 0.0 < m["divergence_time"] <= 0.09
     assert m["nonfinite_steps"] > 0 and m["final_abs_error"] == [None, None]
     assert m["warnings"] and m["warnings"][0].startswith("nclptc.k:")
+    assert not any(w.startswith("nclptc.k0: capped") for w in m["warnings"])  # k0_dt_max = 0.5 here
     assert "DIVERGED" in capsys.readouterr().out
 
 
