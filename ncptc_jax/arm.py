@@ -290,8 +290,8 @@ def base_parameters(full_regressor, m_full, n, rng, samples=60, rtol=1e-8):
     The base set is chosen by column pivoting (`_pivoted_independent_columns`: the best
     excited combinations first, as in the identification literature), with ties decided by
     the parameter order so that it does not depend on rounding; each dependent column is
-    regrouped onto the chosen ones by least squares: W[:, dep] = W[:, idx] K. The gap at the
-    rank is wide on the shipped arms (residual norms about 1e-13 against 1e-1 and more).
+    regrouped onto the chosen ones by least squares: W[:, dep] = W[:, idx] K (tested:
+    Y theta = Y_base theta_base on every shipped arm, tests/test_arm.py).
     """
     X = jnp.asarray(rng.uniform(-np.pi, np.pi, (4, samples, n)))
     W = np.asarray(jax.jit(jax.vmap(full_regressor))(*X)).reshape(samples * n, m_full)

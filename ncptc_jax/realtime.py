@@ -128,14 +128,15 @@ class RealTimeController:
             qs, qds = jnp.where(ok_in, q, 0.0), jnp.where(ok_in, qd, 0.0)
             ts = jnp.where(ok_in, t, 0.0)
             tau_c, st_new, info = ctrl.step(g, st, ts, qs, qds, ref)
-            new_flat = ravel_pytree(st_new)[0]
-            # the state may hold inf by design (ie_time before IE), never NaN
-            ok = ok_in & jnp.all(jnp.isfinite(tau_c)) & ~jnp.any(jnp.isnan(new_flat))
-            tau = jnp.where(ok, tau_c, tau_last)
+            ok_tau = ok_in & jnp.all(jnp.isfinite(tau_c))
+            tau = jnp.where(ok_tau, tau_c, tau_last)
             tau = jnp.clip(tau, tau_last - dtau, tau_last + dtau)
             tau = jnp.clip(tau, -tau_max, tau_max)
-            st_new = _commit_applied(st_new, tau)
-            out_flat = jnp.where(ok, ravel_pytree(st_new)[0], flat)
+            new_flat = ravel_pytree(_commit_applied(st_new, tau))[0]  # one flattening per step
+            # the state may hold inf by design (ie_time before IE), never NaN
+            ok = ok_tau & ~jnp.any(jnp.isnan(new_flat))
+            tau = jnp.where(ok, tau, jnp.clip(tau_last, -tau_max, tau_max))
+            out_flat = jnp.where(ok, new_flat, flat)
             th = jnp.where(ok, info.theta_hat, st.theta_hat)
             diag = jnp.stack([ok.astype(tau.dtype), jnp.asarray(info.lambda_min, tau.dtype),
                               jnp.asarray(info.ie_time, tau.dtype)])

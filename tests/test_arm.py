@@ -12,38 +12,6 @@ MODELS = ["two_link", "vp6242", "panda"]
 TOL = 1e-9
 
 
-@pytest.mark.parametrize("name", MODELS)
-def test_regressor_against_mujoco(name):
-    a = A.load_arm(name)
-    m = mujoco.MjModel.from_xml_string(a.xml)
-    d = mujoco.MjData(m)
-    rng = np.random.default_rng(0)
-    Yf = jax.jit(a.full_regressor)
-    Yb = jax.jit(a.regressor)
-    split = jax.jit(a.split_regressor)
-    th = jnp.asarray(a.theta_base)
-    for _ in range(12):
-        q, qd, acc = (rng.uniform(-np.pi, np.pi, a.n) for _ in range(3))
-        d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
-        mujoco.mj_inverse(m, d)
-        args = (jnp.asarray(q), jnp.asarray(qd), jnp.asarray(qd), jnp.asarray(acc))
-        np.testing.assert_allclose(Yf(*args) @ a.theta_full, d.qfrc_inverse, atol=TOL)
-        np.testing.assert_allclose(Yb(*args) @ th, d.qfrc_inverse, atol=TOL)
-        M = np.zeros((a.n, a.n))
-        mujoco.mj_fullM(m, d, M)
-        np.testing.assert_allclose(a.mass_matrix(th, jnp.asarray(q)), M, atol=TOL)
-        rne = np.zeros(a.n)
-        mujoco.mj_rne(m, d, 0, rne)  # C qd + g (no damping)
-        damping = np.asarray(m.dof_damping) * qd
-        np.testing.assert_allclose(np.asarray(a.bias(th, jnp.asarray(q), jnp.asarray(qd))) - damping, rne, atol=TOL)
-        # the split used by the filters, against the generic derivation
-        Y1, Y2 = split(jnp.asarray(q), jnp.asarray(qd))
-        np.testing.assert_allclose(Y1 @ th, M @ qd, atol=TOL)
-        np.testing.assert_allclose(Y2 @ th, np.asarray(a.bias(th, jnp.asarray(q), jnp.asarray(qd)))
-                                   - np.asarray(jax.jvp(lambda qq: a.mass_matrix(th, qq), (jnp.asarray(q),),
-                                                        (jnp.asarray(qd),))[1]) @ qd, atol=1e-8)
-
-
 def test_skew_symmetry_of_christoffel_form():
     a = A.load_arm("vp6242")
     th = jnp.asarray(a.theta_base)
@@ -180,7 +148,7 @@ def _mujoco_reference(xml, q, qd, acc):
     return d.qfrc_inverse.copy(), M, rne + m.dof_damping * qd
 
 
-@pytest.mark.parametrize("source", ["vp6242", "panda", TREE_XML, SLIDER_XML])
+@pytest.mark.parametrize("source", [*MODELS, TREE_XML, SLIDER_XML])
 def test_recursive_dynamics_against_mujoco_c(source):
     """Spatial-algebra regressor, split regressor, mass matrix (CRBA) and bias (RNEA)
     against MuJoCo's C engine at random states; the Christoffel regressor for v != qd and
@@ -192,12 +160,14 @@ def test_recursive_dynamics_against_mujoco_c(source):
     fL = jax.jit(a.lagrangian_full_regressor)
     fH = jax.jit(a.mass_matrix)
     fb = jax.jit(a.bias)
+    fYb = jax.jit(a.regressor)
     th = jnp.asarray(a.theta_base)
-    for _ in range(6):
+    for _ in range(12):
         q, qd, v, acc = (rng.uniform(-2, 2, a.n) for _ in range(4))
         tau, M, bias = _mujoco_reference(a.xml, q, qd, acc)
         Q, QD, V, ACC = (jnp.asarray(x) for x in (q, qd, v, acc))
         np.testing.assert_allclose(fY(Q, QD, QD, ACC) @ a.theta_full, tau, atol=1e-10)
+        np.testing.assert_allclose(fYb(Q, QD, QD, ACC) @ th, tau, atol=1e-10)  # base parameters
         np.testing.assert_allclose(fH(th, Q), M, atol=1e-10)
         np.testing.assert_allclose(fb(th, Q, QD), bias, atol=1e-10)
         # v != qd: the Christoffel-consistent C, entry by entry against the Lagrangian form
