@@ -9,14 +9,14 @@ here shadows a submodule):
     built, traj, wall = ncptc_jax.simulate(cfg, "nclptc")
     arm = ncptc_jax.arm_from_mjcf("panda")           # regressor, theta, base parameters
 """
-from .api import run_metrics, simulate
-from .arm import ArmModel, arm_from_mjcf
-from .baselines import FTSMC, FTSMPPC, GCLFTC, SlotineLi
-from .config import ConfigError
-from .config import load as load_config
-from .nclptc import NCLPTC, NCLPTCGains
-from .rollout import RolloutParams, Scenario, batch_params, make_rollout, shard_batch
-from .two_link import TwoLinkArm
+from ncptc_jax.app.api import run_metrics, simulate
+from ncptc_jax.models.arm import ArmModel, arm_from_mjcf
+from ncptc_jax.controllers.baselines import FTSMC, FTSMPPC, GCLFTC, SlotineLi
+from ncptc_jax.app.config import ConfigError
+from ncptc_jax.app.config import load as load_config
+from ncptc_jax.controllers.nclptc import NCLPTC, NCLPTCGains
+from ncptc_jax.sim.rollout import RolloutParams, Scenario, batch_params, make_rollout, shard_batch
+from ncptc_jax.models.two_link import TwoLinkArm
 
 __version__ = "0.1.0"
 

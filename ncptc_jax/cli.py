@@ -16,21 +16,21 @@ from pathlib import Path
 
 
 def _load(path):
-    from .config import load
+    from ncptc_jax.app.config import load
 
     return load(path)
 
 
 def _check_controllers(names):
     """The names, each checked against the config schema's controllers (ConfigError)."""
-    from .config import check_controller
+    from ncptc_jax.app.config import check_controller
 
     return [check_controller(x) for x in names]
 
 
 def _warn(cfg, controllers=None):
     """Print the config's warnings to stderr; return them (for metrics.json)."""
-    from .config import config_warnings
+    from ncptc_jax.app.config import config_warnings
 
     ws = config_warnings(cfg, controllers)
     for w in ws:
@@ -53,7 +53,7 @@ def cmd_validate(args):
 def _nominal_line(cfg):
     """Print where the controllers' nominal model comes from (one line on stdout); return
     the key that metrics.json records as `nominal_model_source`."""
-    from .build import nominal_model_source
+    from ncptc_jax.app.build import nominal_model_source
 
     key, line = nominal_model_source(cfg)
     print(line)
@@ -65,9 +65,9 @@ def cmd_run(args):
         _check_controllers([args.controller])
     cfg = _load(args.config)
     _nominal_line(cfg)
-    from . import api
-    from .figures import run_figures
-    from .io import atomic_write_json
+    from ncptc_jax.app import api
+    from ncptc_jax.app.figures import run_figures
+    from ncptc_jax.app.io import atomic_write_json
 
     out = Path(args.out)
     name = args.controller or cfg["controller"]["name"]
@@ -92,10 +92,10 @@ def cmd_compare(args):
     names = None if args.controllers is None else _check_controllers([x.strip() for x in args.controllers.split(",")])
     cfg = _load(args.config)
     nominal = _nominal_line(cfg)
-    from . import api
-    from .compare import markdown_table
-    from .figures import comparison_figures
-    from .io import atomic_write_json, atomic_write_text
+    from ncptc_jax.app import api
+    from ncptc_jax.app.compare import markdown_table
+    from ncptc_jax.app.figures import comparison_figures
+    from ncptc_jax.app.io import atomic_write_json, atomic_write_text
 
     out = Path(args.out)
     names = names or cfg["controller"]["compare"]
@@ -128,29 +128,29 @@ def cmd_realtime(args):
         _check_controllers([args.controller])
     cfg = _load(args.config)
     if "XLA_FLAGS" not in os.environ:  # read when the CPU client starts (no computation has run yet)
-        from .realtime import single_thread_cpu_flags
+        from ncptc_jax.app.realtime import single_thread_cpu_flags
 
         os.environ["XLA_FLAGS"] = single_thread_cpu_flags()
     import jax
     import numpy as np
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)  # run each step on the calling thread
-    from . import realtime as RT
-    from .figures import latency_figure
-    from .io import atomic_savez, atomic_write_json
+    from ncptc_jax.app import realtime
+    from ncptc_jax.app.figures import latency_figure
+    from ncptc_jax.app.io import atomic_savez, atomic_write_json
 
     out = Path(args.out)
     name = args.controller or cfg["controller"]["name"]
     warnings = _warn(cfg, [name])
-    rt = RT.RealTimeController(cfg, name).configure()
-    rec = RT.run_loop(rt, args.seconds, paced=not args.unpaced, spin_us=args.spin_us)
+    rt = realtime.RealTimeController(cfg, name).configure()
+    rec = realtime.run_loop(rt, args.seconds, paced=not args.unpaced, spin_us=args.spin_us)
     st = rt.stats()
     dev = jax.devices()[0]
     lat = {**st, "controller": name, "config": cfg["_path"], "paced": not args.unpaced, "compile_s": rt.compile_s,
            "device": f"{dev.platform}: {dev.device_kind}", "host": platform.processor() or platform.machine(),
            "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "spin_us": args.spin_us,
            "late_start_p99_us": float(np.percentile(rec["late_us"], 99)) if not args.unpaced else None}
-    met, _ = RT.loop_metrics(rt, rec)
+    met, _ = realtime.loop_metrics(rt, rec)
     met.update(controller=name, warnings=warnings, plant="mujoco C mj_step (realtime loop)")
     atomic_savez(out / "trajectory.npz", **{k: v for k, v in rec.items()}, latency_us=rt.latencies_us())
     latency_figure(rt.latencies_us(), rt.dt * 1e6, out / "figures" / "latency.png",
@@ -165,13 +165,13 @@ def cmd_realtime(args):
 def cmd_tune(args):
     if args.controller is not None:
         _check_controllers([args.controller])
-    from tuning.cli import main as tune_main
+    from ncptc_jax.tune.loop import main as tune_main
 
     return tune_main(args)
 
 
 def cmd_bench(args):
-    from benchmarks.bench import main as bench_main
+    from ncptc_jax.bench.bench import main as bench_main
 
     return bench_main(args)
 
@@ -219,7 +219,7 @@ def main(argv=None):
     p.add_argument("--refresh", default=None, choices=["step", "block"], help="override learning.refresh of the configs")
     p.set_defaults(fn=cmd_bench)
     args = ap.parse_args(argv)
-    from .config import ConfigError
+    from ncptc_jax.app.config import ConfigError
 
     try:
         return args.fn(args)

@@ -4,7 +4,7 @@ import nbformat as nbf
 
 HEAD = """import os, numpy as np, matplotlib.pyplot as plt
 SHORT = os.environ.get("NCPTC_SHORT", "0") == "1"   # short settings for CI
-from ncptc_jax import config, api
+from ncptc_jax.app import config, api
 ROOT = os.path.abspath(os.path.join(os.getcwd(), ".."))
 def cfg(name, horizon=None, **over):
     c = config.load(os.path.join(ROOT, "configs", f"{name}.toml"))
@@ -39,7 +39,7 @@ for case, H in [("case1_regulation", H1), ("case2_tracking", H2)]:
         ax[j].set_ylim(-1.5 * tr.record.upper[:, j].max(), 1.5 * tr.record.upper[:, j].max())
     ax[0].legend(ncol=3, fontsize=7); ax[0].set_title(f"{case}: errors and bounds (Figs. 3/4)")
     plt.show()""",
-"""from ncptc_jax.compare import markdown_table
+"""from ncptc_jax.app.compare import markdown_table
 from IPython.display import Markdown, display
 for case, runs in results.items():
     display(Markdown(f"### {case}\\n" + markdown_table({n: m for n, (_, _, m) in runs.items()})))""",
@@ -80,8 +80,8 @@ plt.show()""",
 ]),
 "03_gain_tuning": ("Gain tuning: the paper's gains against tuned ones", [
 """import copy, tempfile, pathlib
-from tuning.cli import run_tuning
-from tuning import tuner as T
+from ncptc_jax.tune.loop import run_tuning
+from ncptc_jax.tune import tuner
 c = cfg("case1_regulation")
 if SHORT:
     c["tuning"].update(iters=3, batch=2, heldout=2, horizon=0.3)
@@ -93,7 +93,7 @@ print("black box at equal budget:", res["blackbox"])""",
 """h = res["history"]
 fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
 ax[0].plot([x["iter"] for x in h], [x["cost"] for x in h], label="cost (sat, as configured)")
-if "surrogate_cost" in h[0]:  # the tuner follows the gradient of the C^1 switch (tuning/tuner.py)
+if "surrogate_cost" in h[0]:  # the tuner follows the gradient of the C^1 switch (ncptc_jax/tune/tuner.py)
     ax[0].plot([x["iter"] for x in h], [x["surrogate_cost"] for x in h], "--", label="surrogate (softsat)")
 ax[0].axvline(res["selected_iter"], color="k", ls=":", label="selected iterate")
 ax[0].legend(); ax[0].set_title("training cost"); ax[0].set_xlabel("iteration")
@@ -102,7 +102,7 @@ ax[1].plot([x["iter"] for x in h], [x["iota_margin"] for x in h], label="iota - 
 ax[1].legend(); ax[1].set_title("constraints (positive at every iterate)")
 plt.show()""",
 """# the constraint surface: omega bound over (lam, mu) for k = 5
-from ncptc_jax.sliding import omega_bound
+from ncptc_jax.laws.sliding import omega_bound
 mu = np.linspace(0.2, 3, 100); lam_over = np.linspace(1.05, 4, 100)
 M, Lr = np.meshgrid(mu, lam_over); Lam = Lr * (1 + M)
 plt.contourf(M, Lr, np.log10(np.asarray(omega_bound(5.0, Lam, M))), 30); plt.colorbar(label="log10 omega bound")
@@ -110,7 +110,9 @@ plt.xlabel("mu"); plt.ylabel("iota = lam / (1 + mu)"); plt.show()""",
 ]),
 "04_monte_carlo": ("Monte Carlo with vmap: initial conditions and payloads", [
 """import jax, jax.numpy as jnp
-from ncptc_jax import build, rollout as RO, references as R
+from ncptc_jax.app import build
+from ncptc_jax.sim import rollout
+from ncptc_jax.laws import references
 N = 64 if SHORT else 4096
 H = 0.5 if SHORT else 3.0
 c = cfg("case1_regulation", H); c["run"]["record_every"] = int(round(H / c["run"]["dt"]))
@@ -134,7 +136,7 @@ plt.show()""",
 ]),
 "05_nlink_mjx": ("n-link arms in MJX: base parameters and convergence", [
 """import jax, jax.numpy as jnp, mujoco
-from ncptc_jax.arm import load_arm
+from ncptc_jax.models.arm import load_arm
 for name in ["vp6242", "panda"]:
     a = load_arm(name)
     m = mujoco.MjModel.from_xml_string(a.xml); d = mujoco.MjData(m)

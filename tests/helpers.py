@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from ncptc_jax.config import validate
+from ncptc_jax.app.config import validate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

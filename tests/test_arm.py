@@ -5,15 +5,15 @@ import mujoco
 import numpy as np
 import pytest
 
-from ncptc_jax import arm as A
-from ncptc_jax import learning as L
+from ncptc_jax.models import arm
+from ncptc_jax.laws import learning
 
 MODELS = ["two_link", "vp6242", "panda"]
 TOL = 1e-9
 
 
 def test_skew_symmetry_of_christoffel_form():
-    a = A.load_arm("vp6242")
+    a = arm.load_arm("vp6242")
     th = jnp.asarray(a.theta_base)
     rng = np.random.default_rng(1)
     q, qd = jnp.asarray(rng.normal(size=6)), jnp.asarray(rng.normal(size=6))
@@ -25,7 +25,7 @@ def test_skew_symmetry_of_christoffel_form():
 
 
 def test_base_parameters_reproduce_full_torques():
-    a = A.load_arm("panda")
+    a = arm.load_arm("panda")
     rng = np.random.default_rng(2)
     for _ in range(5):
         args = [jnp.asarray(rng.normal(size=a.n)) for _ in range(4)]
@@ -35,20 +35,20 @@ def test_base_parameters_reproduce_full_torques():
 
 
 def test_generic_split_matches_arm_split():
-    a = A.load_arm("two_link")
+    a = arm.load_arm("two_link")
 
     class Generic:
         n, m = a.n, a.m
         regressor = staticmethod(a.regressor)
 
     q, qd = jnp.array([0.3, -1.1]), jnp.array([0.7, 0.2])
-    for x, y in zip(L.split_regressor(Generic(), q, qd), a.split_regressor(q, qd)):
+    for x, y in zip(learning.split_regressor(Generic(), q, qd), a.split_regressor(q, qd)):
         np.testing.assert_allclose(x, y, atol=1e-12)
 
 
 def test_unknown_model_is_a_clear_error():
     with pytest.raises(FileNotFoundError, match="shipped models"):
-        A.load_arm("no_such_arm")
+        arm.load_arm("no_such_arm")
 
 
 SLIDER_XML = """<mujoco><option gravity="0 0 -9.81"/><worldbody>
@@ -153,7 +153,7 @@ def test_recursive_dynamics_against_mujoco_c(source):
     """Spatial-algebra regressor, split regressor, mass matrix (CRBA) and bias (RNEA)
     against MuJoCo's C engine at random states; the Christoffel regressor for v != qd and
     the split against the Lagrangian oracle (the first implementation)."""
-    a = A.load_arm(source)
+    a = arm.load_arm(source)
     rng = np.random.default_rng(11)
     fY = jax.jit(a.full_regressor)
     fS = jax.jit(a.full_split_regressor)
@@ -185,7 +185,7 @@ def test_recursive_dynamics_against_mujoco_c(source):
 def test_tree_model_base_parameters_and_float32():
     """The branching model: base parameters reproduce the torques; float32 regressor within
     float32 rounding of MuJoCo's float64 torques."""
-    a = A.load_arm(TREE_XML)
+    a = arm.load_arm(TREE_XML)
     assert a.n == 4 and a.m < a.m_full
     rng = np.random.default_rng(12)
     for _ in range(4):
@@ -202,11 +202,11 @@ def test_six_joint_closed_loop_short_run():
     finite, the estimate moving towards the base parameters."""
     import copy
 
-    from ncptc_jax import config as C
-    from ncptc_jax.api import run_metrics, simulate
+    from ncptc_jax.app import config
+    from ncptc_jax.app.api import run_metrics, simulate
 
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
-    cfg = copy.deepcopy(C.load(root / "configs" / "vp6242_tracking.toml"))
+    cfg = copy.deepcopy(config.load(root / "configs" / "vp6242_tracking.toml"))
     cfg["run"]["horizon"] = 0.3
     cfg["run"]["record_every"] = 10
     cfg["learning"]["T_e"] = 0.3

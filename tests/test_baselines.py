@@ -3,10 +3,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ncptc_jax import baselines as B
-from ncptc_jax import build
-from ncptc_jax import references as R
-from ncptc_jax.api import simulate
+from ncptc_jax.controllers import baselines
+from ncptc_jax.app import build
+from ncptc_jax.laws import references
+from ncptc_jax.app.api import simulate
 
 from helpers import short_config
 
@@ -15,13 +15,13 @@ NAMES = ["nclptc", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learni
 
 def test_sig_smooth_is_nonsingular_and_continuous():
     x = jnp.linspace(-0.1, 0.1, 2001)
-    y = B.sig_smooth(x, 0.7, 0.03)
+    y = baselines.sig_smooth(x, 0.7, 0.03)
     outer = np.abs(x) ** 0.7 * np.sign(x)
     sel = np.abs(x) >= 0.03
     np.testing.assert_allclose(y[sel], outer[sel], rtol=1e-12)
-    d = jax.vmap(jax.grad(lambda v: B.sig_smooth(v, 0.7, 0.03)))(x)
+    d = jax.vmap(jax.grad(lambda v: baselines.sig_smooth(v, 0.7, 0.03)))(x)
     assert np.all(np.isfinite(d)) and float(jnp.max(d)) <= 0.03 ** (0.7 - 1) * (1 + 1e-9)
-    np.testing.assert_allclose(B.sig_smooth(jnp.asarray(0.03 - 1e-12), 0.7, 0.03), 0.03**0.7, rtol=1e-9)
+    np.testing.assert_allclose(baselines.sig_smooth(jnp.asarray(0.03 - 1e-12), 0.7, 0.03), 0.03**0.7, rtol=1e-9)
 
 
 def _state(name, cfg):
@@ -38,16 +38,16 @@ def test_ftsmc_law_matches_equations():
     t = jnp.asarray(0.2)
     q, qd = p.q0 + 0.01, jnp.array([0.3, -0.2])
     tau, _, _ = ctrl.step(g, st, t, q, qd, p.ref)
-    q_d, qd_d, qdd_d = R.derivatives(p.ref, t)
+    q_d, qd_d, qdd_d = references.derivatives(p.ref, t)
     e, ed = q - q_d, qd - qd_d
-    qd_r = qd_d - g.Ka * B.sig(e, g.r) - g.Kb * B.sig_smooth(e, g.p, g.delta)
+    qd_r = qd_d - g.Ka * baselines.sig(e, g.r) - g.Kb * baselines.sig_smooth(e, g.p, g.delta)
     h = 1e-7
-    dqr = lambda tt, qq: R.derivatives(p.ref, tt)[1] - g.Ka * B.sig(qq - R.derivatives(p.ref, tt)[0], g.r) - \
-        g.Kb * B.sig_smooth(qq - R.derivatives(p.ref, tt)[0], g.p, g.delta)
+    dqr = lambda tt, qq: references.derivatives(p.ref, tt)[1] - g.Ka * baselines.sig(qq - references.derivatives(p.ref, tt)[0], g.r) - \
+        g.Kb * baselines.sig_smooth(qq - references.derivatives(p.ref, tt)[0], g.p, g.delta)
     qdd_r = (dqr(t + h, q + h * qd) - dqr(t - h, q - h * qd)) / (2 * h)
     s = qd - qd_r
     Y = b.arm.regressor(q, qd, qd_r, qdd_r)
-    expect = Y @ g.theta_nom - g.Lambda * (g.Kc * s + g.k * B.sig(s, g.sigma) + g.k * jnp.clip(s / g.delta, -1, 1))
+    expect = Y @ g.theta_nom - g.Lambda * (g.Kc * s + g.k * baselines.sig(s, g.sigma) + g.k * jnp.clip(s / g.delta, -1, 1))
     np.testing.assert_allclose(tau, expect, rtol=1e-6, atol=1e-6)
     del e, ed
 
@@ -58,7 +58,7 @@ def test_slotine_li_law_matches_equations():
     t = jnp.asarray(0.1)
     q, qd = p.q0 + 0.02, jnp.array([0.1, 0.4])
     tau, st2, info = ctrl.step(g, st, t, q, qd, p.ref)
-    q_d, qd_d, qdd_d = R.derivatives(p.ref, t)
+    q_d, qd_d, qdd_d = references.derivatives(p.ref, t)
     e, ed = q - q_d, qd - qd_d
     s = ed + g.Lambda_e * e
     Y = b.arm.regressor(q, qd, qd_d - g.Lambda_e * e, qdd_d - g.Lambda_e * ed)
@@ -87,25 +87,25 @@ def _fd_qdd_r(fn, t, q, qd, h=1e-7):
 
 
 def test_ftsmppc_law_matches_equations():
-    from ncptc_jax.ppf import transform
+    from ncptc_jax.laws.ppf import transform
 
     cfg = short_config(**{"run.dtype": "float64"})
     b, ctrl, g, st, p = _state("ftsmppc", cfg)
     t = jnp.asarray(0.15)
-    q_d, _, _ = R.derivatives(p.ref, t)
+    q_d, _, _ = references.derivatives(p.ref, t)
     q, qd = q_d + jnp.array([0.05, -0.01]), jnp.array([0.2, -0.1])
     tau, _, _ = ctrl.step(g, st, t, q, qd, p.ref)
 
     def qdr(tt, qq):
-        q_d, qd_d, _ = R.derivatives(p.ref, tt)
+        q_d, qd_d, _ = references.derivatives(p.ref, tt)
         e = qq - q_d
         tr = transform(g.ppf, st.d_lo, st.d_hi, tt, e)
-        return qd_d - tr.alpha * e - (g.K1 * B.sig(tr.zeta, g.r) + g.K2 * B.sig_smooth(tr.zeta, g.p, g.delta)) / tr.beta
+        return qd_d - tr.alpha * e - (g.K1 * baselines.sig(tr.zeta, g.r) + g.K2 * baselines.sig_smooth(tr.zeta, g.p, g.delta)) / tr.beta
 
     vr = qdr(t, q)
     sg = qd - vr
     Y = b.arm.regressor(q, qd, vr, _fd_qdd_r(qdr, t, q, qd))
-    fb = g.K0 * sg + g.k * B.sig(sg, g.sigma) + g.k * jnp.clip(sg / g.delta, -1, 1)
+    fb = g.K0 * sg + g.k * baselines.sig(sg, g.sigma) + g.k * jnp.clip(sg / g.delta, -1, 1)
     np.testing.assert_allclose(tau, Y @ g.theta_nom - g.Lambda * fb, rtol=1e-6, atol=1e-6)
 
 
@@ -129,7 +129,7 @@ def test_gclftc_and_composite_learning_updates_match_equations():
         assert e_after < 0.5 * e_before, name
         # and equals the proximal step written out: linear (composite) or quadratic (GCLFTC) data term
         G = g.learn.Gamma
-        q_d, qd_d, qdd_d = R.derivatives(p.ref, t)
+        q_d, qd_d, qdd_d = references.derivatives(p.ref, t)
         if name == "composite_learning":
             e, ed = q - q_d, qd - qd_d
             s = ed + g.Lambda_e * e

@@ -5,7 +5,7 @@ import sys
 import pytest
 
 from ncptc_jax import cli
-from ncptc_jax.config import ConfigError, validate
+from ncptc_jax.app.config import ConfigError, validate
 
 from helpers import ROOT, raw_config, short_config
 
@@ -89,12 +89,12 @@ def test_cli_run_writes_outputs(tmp_path):
 
 
 def test_shipped_two_link_mjcf_matches_generator():
-    from ncptc_jax import two_link as TL
+    from ncptc_jax.models import two_link
 
     cfg = short_config()
     a = cfg["arm"]
-    phys = TL.TwoLinkPhysical(a["m1"], a["m2"], a["l1"], a["l2"], a["lc1"], a["lc2"], a["I1"], a["I2"], a["f1"], a["f2"])
-    assert (ROOT / "ncptc_jax" / "models" / "two_link.xml").read_text() == TL.mjcf(phys)
+    phys = two_link.TwoLinkPhysical(a["m1"], a["m2"], a["l1"], a["l2"], a["lc1"], a["lc2"], a["I1"], a["I2"], a["f1"], a["f2"])
+    assert (ROOT / "ncptc_jax" / "models" / "two_link.xml").read_text() == two_link.mjcf(phys)
 
 
 def test_compare_every_controller_on_an_mjcf_arm_with_the_mjx_plant(tmp_path):

@@ -6,8 +6,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from ncptc_jax import config
-from ncptc_jax.api import run_metrics, simulate
+from ncptc_jax.app import config
+from ncptc_jax.app.api import run_metrics, simulate
 
 FAULTS = sorted((pathlib.Path(__file__).resolve().parents[1] / "configs" / "faults").glob("*.toml"))
 

@@ -3,9 +3,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ncptc_jax import learning as L
-from ncptc_jax import two_link as TL
-from ncptc_jax.api import simulate
+from ncptc_jax.laws import learning
+from ncptc_jax.models import two_link
+from ncptc_jax.app.api import simulate
 
 from helpers import short_config
 
@@ -13,7 +13,7 @@ from helpers import short_config
 def _lg(m=7, Gamma=None, eps_gain=1.0):
     f = jnp.asarray
     G = jnp.ones(m) * 0.5 if Gamma is None else Gamma
-    return L.LearningGains(G, f(20.0), f(0.3), f(0.06), jnp.ones(m), -10 * jnp.ones(m), 10 * jnp.ones(m),
+    return learning.LearningGains(G, f(20.0), f(0.3), f(0.06), jnp.ones(m), -10 * jnp.ones(m), 10 * jnp.ones(m),
                            f(0.8), f(0.5), f(1e-12), f(eps_gain))
 
 
@@ -29,8 +29,8 @@ def test_implicit_step_equals_direct_solve():
     G = jnp.asarray(rng.uniform(0.1, 2.0, m))
     g = _lg(m, G, eps_gain=3.0)
     dt = 1e-3
-    new, eps = L.composite_update(g, th, Theta, N, Y, sigma, dt, "implicit")
-    kap = g.eps_gain * L.epsilon_gain(g, N - Theta @ th)
+    new, eps = learning.composite_update(g, th, Theta, N, Y, sigma, dt, "implicit")
+    kap = g.eps_gain * learning.epsilon_gain(g, N - Theta @ th)
     Amat = G[:, None] * (Theta.T * G[None, :]) @ Theta
     b = th + dt * G * (kap * Theta.T @ (G * N) - Y.T @ sigma)
     direct = np.linalg.solve(np.eye(m) + dt * kap * np.asarray(Amat), np.asarray(b))
@@ -44,8 +44,8 @@ def test_explicit_step_is_the_printed_law():
     Theta, N = jnp.asarray(A @ A.T), jnp.asarray(rng.normal(size=m))
     Y, sigma, th = jnp.asarray(rng.normal(size=(2, m))), jnp.asarray(rng.normal(size=2)), jnp.zeros(m)
     g = _lg(m)
-    new, eps = L.composite_update(g, th, Theta, N, Y, sigma, 1e-3, "explicit")
-    kap = L.epsilon_gain(g, eps)
+    new, eps = learning.composite_update(g, th, Theta, N, Y, sigma, 1e-3, "explicit")
+    kap = learning.epsilon_gain(g, eps)
     expect = th + 1e-3 * g.Gamma * (kap * Theta.T @ (g.Gamma * eps) - Y.T @ sigma)
     np.testing.assert_allclose(new, expect, rtol=1e-12)
 
@@ -57,35 +57,36 @@ def test_large_gain_is_a_least_squares_reset():
     Theta = jnp.asarray(A @ A.T + np.eye(m))
     theta_true = jnp.asarray(rng.uniform(-1, 1, m))
     g = _lg(m, eps_gain=1e12)
-    new, _ = L.composite_update(g, jnp.zeros(m), Theta, Theta @ theta_true, jnp.zeros((2, m)), jnp.zeros(2), 1e-3)
+    new, _ = learning.composite_update(g, jnp.zeros(m), Theta, Theta @ theta_true, jnp.zeros((2, m)), jnp.zeros(2), 1e-3)
     np.testing.assert_allclose(new, theta_true, rtol=1e-6, atol=1e-8)
 
 
 def test_projection_box():
     g = _lg()
-    out = L.project(g, jnp.array([-20.0, 20.0, 0.0, 5.0, -5.0, 11.0, -11.0]))
+    out = learning.project(g, jnp.array([-20.0, 20.0, 0.0, 5.0, -5.0, 11.0, -11.0]))
     np.testing.assert_array_equal(out, [-10, 10, 0, 5, -5, 10, -10])
 
 
 def test_filtered_identity_along_closed_loop():
     """tau_f = W_f theta along a closed-loop trajectory (docs/method.md §7-§8), and Theta theta = N."""
     cfg = short_config(horizon=0.5, **{"run.dtype": "float64"})
-    from ncptc_jax import build, rollout as RO
+    from ncptc_jax.app import build
+    from ncptc_jax.sim import rollout
 
     b = build.build(cfg)
     scn, p = b.scenario, b.params
 
     @jax.jit
     def go(p):
-        c = RO.init_carry(scn, p)
-        c, _ = jax.lax.scan(lambda c, _: RO._step(scn, p, c), c, None, length=scn.steps)
+        c = rollout.init_carry(scn, p)
+        c, _ = jax.lax.scan(lambda c, _: rollout._step(scn, p, c), c, None, length=scn.steps)
         return c
 
     c = go(p)
-    arm = TL.TwoLinkArm()
+    arm = two_link.TwoLinkArm()
     q, qd = c.plant.q, c.plant.qd
-    Y1, _ = L.split_regressor(arm, q, qd)
-    Wf = L.filtered_regressor(p.gains.learn.a, c.ctrl.filt, c.ctrl.filt.Y1p)
+    Y1, _ = learning.split_regressor(arm, q, qd)
+    Wf = learning.filtered_regressor(p.gains.learn.a, c.ctrl.filt, c.ctrl.filt.Y1p)
     theta = jnp.asarray(b.theta)
     np.testing.assert_allclose(Wf @ theta, c.ctrl.filt.tauf, rtol=2e-3, atol=2e-3)
     Theta = c.ctrl.exc.Theta_bar
@@ -97,12 +98,12 @@ def test_excitation_ring_matches_full_window():
     """Block sums: exact while t < t_d, then a window of between (K-1)B and KB steps."""
     m, K, B = 3, 4, 5
     g = _lg(m)
-    ex = L.excitation_init(m, K, jnp.float64)
+    ex = learning.excitation_init(m, K, jnp.float64)
     rng = np.random.default_rng(3)
     Ws = [jnp.asarray(rng.normal(size=(2, m))) for _ in range(40)]
     for k, W in enumerate(Ws):
-        ex = L.excitation_step(g, ex, W, jnp.zeros(2), 0.0, 1.0, B, "fixed")
-        Theta = np.asarray(L.window(ex)[0])
+        ex = learning.excitation_step(g, ex, W, jnp.zeros(2), 0.0, 1.0, B, "fixed")
+        Theta = np.asarray(learning.window(ex)[0])
         steps_in = (k + 1) if k + 1 <= K * B - 1 else (K - 1) * B + ((k + 1) % B)
         expect = sum(np.asarray(w.T @ w) for w in Ws[k + 1 - steps_in:k + 1])
         np.testing.assert_allclose(Theta, expect, rtol=1e-12, atol=1e-12)
@@ -117,9 +118,9 @@ def test_lambda_min_is_taken_once_per_block_and_exact_there():
     g = _lg(m)._replace(theta_scale=jnp.asarray([1.0, 2.0, 0.5]), T_e=jnp.asarray(12.0))
     rng = np.random.default_rng(4)
     Ws = jnp.asarray(rng.normal(size=(2, 30, 2, m)))
-    step = jax.jit(lambda ex, W, t: L.excitation_step(g, ex, W, jnp.zeros(2), t, 1.0, B, "fixed"))
-    ex = L.excitation_init(m, K, jnp.float64)
-    exs = jax.vmap(lambda _: L.excitation_init(m, K, jnp.float64))(jnp.arange(2))
+    step = jax.jit(lambda ex, W, t: learning.excitation_step(g, ex, W, jnp.zeros(2), t, 1.0, B, "fixed"))
+    ex = learning.excitation_init(m, K, jnp.float64)
+    exs = jax.vmap(lambda _: learning.excitation_init(m, K, jnp.float64))(jnp.arange(2))
     vstep = jax.jit(jax.vmap(step, in_axes=(0, 0, None)))
     D = np.diag([1.0, 2.0, 0.5])
     prev = float(ex.lam_win)
@@ -127,7 +128,7 @@ def test_lambda_min_is_taken_once_per_block_and_exact_there():
         t = jnp.asarray(float(k))
         ex = step(ex, Ws[0, k], t)
         exs = vstep(exs, Ws[:, k], t)
-        Theta = np.asarray(L.window(ex)[0])
+        Theta = np.asarray(learning.window(ex)[0])
         if (k + 1) % B == 0:
             assert float(ex.lam_win) == pytest.approx(np.linalg.eigvalsh(D @ Theta @ D)[0], rel=1e-9, abs=1e-12)
         else:
@@ -158,7 +159,7 @@ def test_spectral_step_jvp_finite_at_degenerate_and_matches_fd():
         # at S = 0 only PSD directions keep S PSD (the linear step clips negative eigenvalues)
         dS = dS @ dS.T if at_zero else dS + dS.T
         for quad in (True, False):
-            f = lambda x: L.spectral_step(S + x * dS, 2.0 + x, v1 + x * v2, v2, quad)
+            f = lambda x: learning.spectral_step(S + x * dS, 2.0 + x, v1 + x * v2, v2, quad)
             _, tan = jax.jvp(f, (0.0,), (1.0,))
             h = 1e-6
             fd = (f(h) - f(0.0)) / h if at_zero else (f(h) - f(-h)) / (2 * h)
@@ -175,15 +176,15 @@ def test_update_gradients_finite_at_eps_zero_and_box_boundary():
     g = _lg(m, eps_gain=1e3)._replace(lower=jnp.zeros(m))
     Y, sigma = jnp.asarray(rng.normal(size=(2, m))), jnp.zeros(2)
     for th0 in [theta, jnp.zeros(m)]:  # eps = 0 exactly; theta_hat on the box boundary
-        f = lambda th, G: jnp.sum(L.composite_update(g._replace(Gamma=G), th, Theta, Theta @ theta, Y, sigma, 1e-3)[0])
+        f = lambda th, G: jnp.sum(learning.composite_update(g._replace(Gamma=G), th, Theta, Theta @ theta, Y, sigma, 1e-3)[0])
         gr = jax.grad(f, argnums=(0, 1))(th0, g.Gamma)
         assert all(np.all(np.isfinite(x)) for x in gr)
-    gr = jax.grad(lambda e: L.epsilon_gain(g, e))(jnp.zeros(m))
+    gr = jax.grad(lambda e: learning.epsilon_gain(g, e))(jnp.zeros(m))
     assert np.all(np.isfinite(gr))
 
 
 def test_atomic_write_leaves_no_partial_file(tmp_path):
-    from ncptc_jax.io import atomic_write_json
+    from ncptc_jax.app.io import atomic_write_json
 
     target = tmp_path / "metrics.json"
 
@@ -210,8 +211,8 @@ def test_block_refresh_takes_full_windows_at_block_ends_only():
     rng = np.random.default_rng(9)
     Ws = [jnp.asarray(rng.normal(size=(2, m))) for _ in range(40)]
     taus = [jnp.asarray(rng.normal(size=2)) for _ in range(40)]
-    step = jax.jit(lambda ex, W, tau, t: L.excitation_step(g, ex, W, tau, t, 1.0, B, "fixed", refresh="block"))
-    ex = L.excitation_init(m, K, jnp.float64)
+    step = jax.jit(lambda ex, W, tau, t: learning.excitation_step(g, ex, W, tau, t, 1.0, B, "fixed", refresh="block"))
+    ex = learning.excitation_init(m, K, jnp.float64)
     prev = np.asarray(ex.Theta_bar)
     for k in range(40):
         ex = step(ex, Ws[k], taus[k], jnp.asarray(float(k)))
@@ -242,9 +243,9 @@ def test_cached_step_equals_eigensolve_step_values_and_jvp():
 
     def both(th, Theta, G):
         gg = g._replace(Gamma=G)
-        s, U = jnp.linalg.eigh(L.scaled_data_matrix(G, Theta))
-        a = L.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit")[0]
-        b = L.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit", cache=jax.lax.stop_gradient((U, s)))[0]
+        s, U = jnp.linalg.eigh(learning.scaled_data_matrix(G, Theta))
+        a = learning.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit")[0]
+        b = learning.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit", cache=jax.lax.stop_gradient((U, s)))[0]
         return a, b
 
     a, b = both(th, Theta, g.Gamma)

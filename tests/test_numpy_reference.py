@@ -1,7 +1,7 @@
 import numpy as np
 
-from benchmarks import numpy_ref as NR
-from ncptc_jax.api import simulate
+from ncptc_jax.bench import numpy_ref
+from ncptc_jax.app.api import simulate
 
 from helpers import short_config
 
@@ -9,8 +9,8 @@ from helpers import short_config
 def test_numpy_reference_reproduces_the_jax_trajectory():
     cfg = short_config(horizon=0.4, **{"run.dtype": "float64"})
     b, tr, _ = simulate(cfg)
-    g, ref = NR.gains_from_built(b)
-    out = NR.run(g, b.theta, np.asarray(b.params.q0), np.asarray(b.params.qd0), ref, cfg["run"]["dt"], 400)
+    g, ref = numpy_ref.gains_from_built(b)
+    out = numpy_ref.run(g, b.theta, np.asarray(b.params.q0), np.asarray(b.params.qd0), ref, cfg["run"]["dt"], 400)
     np.testing.assert_allclose(out["q"], tr.record.q, atol=1e-6)
     np.testing.assert_allclose(out["tau"], tr.record.tau, atol=1e-3, rtol=1e-4)
     np.testing.assert_allclose(out["theta_hat"], tr.record.theta_hat, atol=1e-4, rtol=1e-4)

@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ncptc_jax import api, build, compare, figures, metrics
-from ncptc_jax import references as R
+from ncptc_jax.app import api, build, compare, figures
+from ncptc_jax.sim import metrics
+from ncptc_jax.laws import references
 
 from helpers import short_config, stub_trajectory
 
@@ -152,23 +153,23 @@ def test_ik_clamp_works_in_float32():
         x = jnp.asarray(x, f32)
         c2 = (jnp.sum(x**2) - l1**2 - l2**2) / (2 * l1 * l2)
         assert float(c2) >= 1.0  # the cosine argument is at or above 1 in float32
-        q = R.two_link_ik(x, l1, l2, jnp.asarray(1.0, f32))
-        J = jax.jacfwd(R.two_link_ik)(x, l1, l2, jnp.asarray(1.0, f32))
+        q = references.two_link_ik(x, l1, l2, jnp.asarray(1.0, f32))
+        J = jax.jacfwd(references.two_link_ik)(x, l1, l2, jnp.asarray(1.0, f32))
         assert q.dtype == f32 and J.dtype == f32
         assert np.all(np.isfinite(np.asarray(q))) and np.all(np.isfinite(np.asarray(J))), (x, q, J)
         assert abs(float(q[1])) < 2e-3  # straight arm, to the clamp's resolution
     # the fully folded arm (cosine -1) too
     x = jnp.asarray([0.0, 0.0], f32)
-    J = jax.jacfwd(R.two_link_ik)(x + jnp.asarray([1e-4, 0.0], f32), l1, l2, jnp.asarray(1.0, f32))
+    J = jax.jacfwd(references.two_link_ik)(x + jnp.asarray([1e-4, 0.0], f32), l1, l2, jnp.asarray(1.0, f32))
     assert np.all(np.isfinite(np.asarray(J)))
 
 
 def test_circle_reference_touching_the_workspace_boundary_float32():
     """A circle that touches |x| = l1 + l2 at t = 0: q_d, qd_d, qdd_d finite in float32."""
     f = lambda v: jnp.asarray(v, jnp.float32)
-    ref = R.CircleReference(f([0.5, 0.0]), f(0.5), f(2.0), f(0.0), f(0.5), f(0.5), f(1.0))
+    ref = references.CircleReference(f([0.5, 0.0]), f(0.5), f(2.0), f(0.0), f(0.5), f(0.5), f(1.0))
     for tt in (0.0, 1e-3):
-        q, qd, qdd = R.derivatives(ref, f(tt))
+        q, qd, qdd = references.derivatives(ref, f(tt))
         for v in (q, qd, qdd):
             assert v.dtype == jnp.float32
             assert np.all(np.isfinite(np.asarray(v))), (tt, q, qd, qdd)
@@ -176,5 +177,5 @@ def test_circle_reference_touching_the_workspace_boundary_float32():
 
 def test_ik_unchanged_in_float64_inside_the_workspace():
     x = jnp.asarray([0.7, 0.3])
-    q = R.two_link_ik(x, 0.5, 0.5, 1.0)
-    assert np.allclose(np.asarray(R.two_link_fk(q, 0.5, 0.5)), np.asarray(x), atol=1e-12)
+    q = references.two_link_ik(x, 0.5, 0.5, 1.0)
+    assert np.allclose(np.asarray(references.two_link_fk(q, 0.5, 0.5)), np.asarray(x), atol=1e-12)

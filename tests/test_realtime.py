@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from ncptc_jax import api
-from ncptc_jax import realtime as RT
+from ncptc_jax.app import api
+from ncptc_jax.app import realtime
 
 from helpers import short_config
 
@@ -13,7 +13,7 @@ from helpers import short_config
 @pytest.fixture(scope="module")
 def case1_rt():
     cfg = short_config("case1_regulation", horizon=0.3, **{"plant.kind": "mjx", "run.dtype": "float64"})
-    return cfg, RT.RealTimeController(cfg).configure()
+    return cfg, realtime.RealTimeController(cfg).configure()
 
 
 def test_unpaced_loop_equals_the_mjx_rollout(case1_rt):
@@ -21,10 +21,10 @@ def test_unpaced_loop_equals_the_mjx_rollout(case1_rt):
     the same trajectory and metrics as `ncptc run` with the MJX plant (float64)."""
     cfg, rt = case1_rt
     b, traj, _ = api.simulate(cfg, "nclptc")
-    rec = RT.run_loop(rt, 0.3, paced=False)
+    rec = realtime.run_loop(rt, 0.3, paced=False)
     np.testing.assert_allclose(rec["q"], traj.record.q, atol=1e-10)
     np.testing.assert_allclose(rec["tau"], traj.record.tau, atol=1e-8)
-    met, _ = RT.loop_metrics(rt, rec)
+    met, _ = realtime.loop_metrics(rt, rec)
     ref = api.run_metrics(cfg, b, traj)
     assert met["ppb_violations"] == ref["ppb_violations"] == 0
     for k in ("rmse", "iae", "tau_peak", "effort"):
@@ -53,7 +53,7 @@ def test_bad_measurements_never_reach_the_torque(case1_rt):
 
 def test_fault_after_consecutive_bad_steps(case1_rt):
     cfg, _ = case1_rt
-    rt = RT.RealTimeController(cfg, safety=RT.Safety(tau_max=np.array([5.0, 2.0]), max_bad_steps=4)).configure()
+    rt = realtime.RealTimeController(cfg, safety=realtime.Safety(tau_max=np.array([5.0, 2.0]), max_bad_steps=4)).configure()
     q0, qd0 = np.asarray(rt.built.params.q0), np.asarray(rt.built.params.qd0)
     rt.activate(q0, qd0)
     rt.update(0.0, q0, qd0)
@@ -70,8 +70,8 @@ def test_fault_after_consecutive_bad_steps(case1_rt):
 def test_rate_limit_and_saturation_hold_at_every_step(case1_rt):
     cfg, _ = case1_rt
     lim, rate = np.array([3.0, 1.0]), 500.0
-    rt = RT.RealTimeController(cfg, safety=RT.Safety(tau_max=lim, rate_max=rate)).configure()
-    rec = RT.run_loop(rt, 0.3, paced=False)
+    rt = realtime.RealTimeController(cfg, safety=realtime.Safety(tau_max=lim, rate_max=rate)).configure()
+    rec = realtime.run_loop(rt, 0.3, paced=False)
     tau = rec["tau"]
     assert np.all(np.abs(tau) <= lim + 1e-12)
     dtau = np.diff(np.vstack([np.zeros((1, 2)), tau]), axis=0)

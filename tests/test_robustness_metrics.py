@@ -11,8 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ncptc_jax import build, cli, metrics
-from ncptc_jax.config import SCHEMA, load, validate
+from ncptc_jax.app import build
+from ncptc_jax import cli
+from ncptc_jax.sim import metrics
+from ncptc_jax.app.config import SCHEMA, load, validate
 
 from helpers import ROOT, raw_config, short_config, stub_trajectory
 

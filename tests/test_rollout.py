@@ -2,8 +2,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ncptc_jax import build, rollout as RO
-from ncptc_jax.api import simulate
+from ncptc_jax.app import build
+from ncptc_jax.sim import rollout
+from ncptc_jax.app.api import simulate
 
 from helpers import short_config
 
@@ -15,8 +16,8 @@ def test_vmap_over_initial_conditions_matches_single_runs():
     q_d0 = b.params.q0 - jnp.asarray(cfg["initial"]["e0"], b.params.q0.dtype)
     batch = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (3,) + jnp.shape(x)), b.params)
     batch = batch._replace(q0=q_d0[None] + e0s)
-    out = RO.make_rollout(b.scenario, batched=True)(batch)
-    single = RO.make_rollout(b.scenario)
+    out = rollout.make_rollout(b.scenario, batched=True)(batch)
+    single = rollout.make_rollout(b.scenario)
     for i in range(3):
         one = single(b.params._replace(q0=q_d0 + e0s[i]))
         np.testing.assert_allclose(out.record.q[i], one.record.q, rtol=1e-5, atol=1e-6)
@@ -26,7 +27,7 @@ def test_vmap_over_initial_conditions_matches_single_runs():
 def test_gains_are_traced_no_recompile():
     cfg = short_config(horizon=0.05)
     b = build.build(cfg)
-    f = RO.make_rollout(b.scenario)
+    f = rollout.make_rollout(b.scenario)
     f(b.params)
     n0 = f._cache_size()
     g = b.params.gains
@@ -42,16 +43,16 @@ def test_lyapunov_decreases_with_true_model():
     b = build.build(cfg)
     p = b.params._replace(gains=b.params.gains._replace(theta_hat0=jnp.asarray(b.theta)))
     scn = b.scenario
-    from ncptc_jax import sliding as S
-    from ncptc_jax import two_link as TL
+    from ncptc_jax.laws import sliding
+    from ncptc_jax.models import two_link
 
-    tr = RO.make_rollout(scn)(p)
+    tr = rollout.make_rollout(scn)(p)
     g = p.gains
     st = scn.controller.init(g, 0.0, p.q0, p.qd0, p.ref)
 
     def V(t, q, qd):
-        sl = S.sliding(g.ppf, g.smc, st.d_lo, st.d_hi, p.ref, t, q, qd)
-        return 0.5 * sl.sigma @ TL.mass_matrix(jnp.asarray(b.theta), q) @ sl.sigma
+        sl = sliding.sliding(g.ppf, g.smc, st.d_lo, st.d_hi, p.ref, t, q, qd)
+        return 0.5 * sl.sigma @ two_link.mass_matrix(jnp.asarray(b.theta), q) @ sl.sigma
 
     Vs = np.asarray(jax.vmap(V)(tr.record.t, tr.record.q, tr.record.qd))
     assert Vs[-1] < 1e-6 * Vs[0]
@@ -99,11 +100,11 @@ def test_sharded_batch_matches_single_device():
     assert len(jax.local_devices()) >= 4
     cfg = short_config(horizon=0.1)
     b = build.build(cfg)
-    p = RO.batch_params(b.params, 8)
+    p = rollout.batch_params(b.params, 8)
     p = p._replace(q0=p.q0 * jnp.linspace(0.9, 1.1, 8, dtype=p.q0.dtype)[:, None])
-    f = RO.make_rollout(b.scenario, batched=True)
+    f = rollout.make_rollout(b.scenario, batched=True)
     ref = f(p)
-    ps = RO.shard_batch(p)
+    ps = rollout.shard_batch(p)
     assert len(ps.q0.sharding.device_set) == len(jax.local_devices())
     out = f(ps)
     np.testing.assert_allclose(out.record.q, ref.record.q, rtol=1e-6, atol=1e-7)
@@ -111,12 +112,12 @@ def test_sharded_batch_matches_single_device():
     import pytest
 
     with pytest.raises(ValueError, match="multiple of the device count"):
-        RO.shard_batch(RO.batch_params(b.params, 6))
+        rollout.shard_batch(rollout.batch_params(b.params, 6))
 
 
 def test_metrics_do_not_depend_on_recording():
     """rmse and tau_tv use the true horizon, also when only one sample is recorded."""
-    from ncptc_jax.api import run_metrics
+    from ncptc_jax.app.api import run_metrics
 
     c1 = short_config(horizon=0.2)
     c2 = short_config(horizon=0.2, **{"run.record_every": 200})

@@ -6,22 +6,22 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ncptc_jax import ppf as P
-from ncptc_jax import references as R
-from ncptc_jax import sliding as S
+from ncptc_jax.laws import ppf
+from ncptc_jax.laws import references
+from ncptc_jax.laws import sliding
 
 
 def gains(lam=5.4, mu=1.7, k=5.0):
     f = lambda v: jnp.full((2,), v)
-    om = S.omega_bound(f(k), f(lam), f(mu)) * 1.05
-    return S.NFPTSMGains(f(k), f(lam), f(mu), om, f(1.0), f(0.05))
+    om = sliding.omega_bound(f(k), f(lam), f(mu)) * 1.05
+    return sliding.NFPTSMGains(f(k), f(lam), f(mu), om, f(1.0), f(0.05))
 
 
 def test_omega_bound_formula():
     k, lam, mu = 5.0, 5.4, 1.7
     iota = lam / (1 + mu)
     expect = 1 / (k * (iota - 1)) + math.exp(lam / (2 * math.e)) / k
-    np.testing.assert_allclose(S.omega_bound(k, lam, mu), expect, rtol=1e-14)
+    np.testing.assert_allclose(sliding.omega_bound(k, lam, mu), expect, rtol=1e-14)
 
 
 def test_phi_closed_form():
@@ -29,17 +29,17 @@ def test_phi_closed_form():
     z = jnp.array([0.7, -2.0])
     p = 5.4 * z**2 / (1 + 1.7 * z**2)
     expect = g.omega * g.k / g.Ts * np.abs(z) ** p * np.sign(z)  # |z| > delta: sat = sgn
-    np.testing.assert_allclose(S.phi(g, z), expect, rtol=1e-12)
+    np.testing.assert_allclose(sliding.phi(g, z), expect, rtol=1e-12)
 
 
 def test_phi_finite_value_and_gradient_at_zero():
     g = gains()
     for sw in ("sat", "tanh", "softsat"):
-        v = S.phi(g, jnp.zeros(2), sw)
+        v = sliding.phi(g, jnp.zeros(2), sw)
         np.testing.assert_array_equal(v, [0.0, 0.0])
-        gr = jax.jacfwd(lambda z: S.phi(g, z, sw))(jnp.zeros(2))
+        gr = jax.jacfwd(lambda z: sliding.phi(g, z, sw))(jnp.zeros(2))
         assert np.all(np.isfinite(gr))
-        gr2 = jax.grad(lambda z, gg: jnp.sum(S.phi(gg, z, sw)), argnums=(0, 1))(jnp.zeros(2), g)
+        gr2 = jax.grad(lambda z, gg: jnp.sum(sliding.phi(gg, z, sw)), argnums=(0, 1))(jnp.zeros(2), g)
         assert all(np.all(np.isfinite(x)) for x in jax.tree_util.tree_leaves(gr2))
 
 
@@ -48,58 +48,58 @@ def test_phi_finite_value_and_gradient_at_zero():
 def test_property_phi_odd_monotone_finite(z, lam, mu):
     g = gains(lam=max(lam, 1.01 * (1 + mu)), mu=mu)
     zz = jnp.array([z, -z])
-    v = S.phi(g, zz)
+    v = sliding.phi(g, zz)
     assert np.all(np.isfinite(v))
     np.testing.assert_allclose(v[0], -v[1], atol=1e-12)
-    gr = jax.jacfwd(lambda x: S.phi(g, x))(zz)
+    gr = jax.jacfwd(lambda x: sliding.phi(g, x))(zz)
     assert np.all(np.isfinite(gr))
 
 
 def _setup():
     f = lambda v: jnp.asarray(v)
-    ppf = P.PPFParams(f([0.5, 0.1]), f([0.02, 0.02]), f([1.5, 1.5]), f([0.9, 0.9]), f([0.2, 0.2]))
-    ref = R.StepReference(f([0.5]), f([[0.0, 0.0], [0.3, -0.2]]), f(6.0))
-    d_lo, d_hi = P.bounds_from_initial_error(ppf, jnp.array([0.2, -0.03]))
-    return ppf, gains(), ref, d_lo, d_hi
+    pp = ppf.PPFParams(f([0.5, 0.1]), f([0.02, 0.02]), f([1.5, 1.5]), f([0.9, 0.9]), f([0.2, 0.2]))
+    ref = references.StepReference(f([0.5]), f([[0.0, 0.0], [0.3, -0.2]]), f(6.0))
+    d_lo, d_hi = ppf.bounds_from_initial_error(pp, jnp.array([0.2, -0.03]))
+    return pp, gains(), ref, d_lo, d_hi
 
 
 def test_qdd_r_against_finite_differences_along_motion():
-    ppf, g, ref, d_lo, d_hi = _setup()
-    q_fn = lambda t: R.derivatives(ref, t)[0] + P.chi(ppf, t)[0] * jnp.array([0.4 + 0.1 * jnp.sin(7 * t), -0.3])
+    pp, g, ref, d_lo, d_hi = _setup()
+    q_fn = lambda t: references.derivatives(ref, t)[0] + ppf.chi(pp, t)[0] * jnp.array([0.4 + 0.1 * jnp.sin(7 * t), -0.3])
     for t in [0.05, 0.4, 0.7, 1.3]:
         t = jnp.asarray(t)
         q, qd = jax.jvp(q_fn, (t,), (jnp.ones_like(t),))
-        sl = S.sliding(ppf, g, d_lo, d_hi, ref, t, q, qd)
+        sl = sliding.sliding(pp, g, d_lo, d_hi, ref, t, q, qd)
         h = 1e-6
-        vr = lambda tt: S.reference_velocity(ppf, g, d_lo, d_hi, ref, tt, q_fn(tt))[0]
+        vr = lambda tt: sliding.reference_velocity(pp, g, d_lo, d_hi, ref, tt, q_fn(tt))[0]
         fd = (vr(t + h) - vr(t - h)) / (2 * h)
         np.testing.assert_allclose(sl.qdd_r, fd, rtol=1e-5, atol=1e-6)
 
 
 def test_s_equals_zeta_dot_plus_phi():
-    ppf, g, ref, d_lo, d_hi = _setup()
+    pp, g, ref, d_lo, d_hi = _setup()
     t = jnp.asarray(0.3)
-    q_d, qd_d, _ = R.derivatives(ref, t)
+    q_d, qd_d, _ = references.derivatives(ref, t)
     q = q_d + jnp.array([0.05, -0.01])
     qd = qd_d + jnp.array([0.3, 0.2])
-    sl = S.sliding(ppf, g, d_lo, d_hi, ref, t, q, qd)
-    zd = S.zeta_dot(sl.tr, sl.e, qd - qd_d)
-    np.testing.assert_allclose(sl.s, zd + S.phi(g, sl.tr.zeta), rtol=1e-10)
+    sl = sliding.sliding(pp, g, d_lo, d_hi, ref, t, q, qd)
+    zd = sliding.zeta_dot(sl.tr, sl.e, qd - qd_d)
+    np.testing.assert_allclose(sl.s, zd + sliding.phi(g, sl.tr.zeta), rtol=1e-10)
     np.testing.assert_allclose(sl.s, sl.tr.beta * sl.sigma, rtol=1e-12)
 
 
 def test_sliding_finite_at_zero_error():
-    ppf, g, ref, d_lo, d_hi = _setup()
+    pp, g, ref, d_lo, d_hi = _setup()
     t = jnp.asarray(0.2)
-    q_d, qd_d, _ = R.derivatives(ref, t)
-    sl = S.sliding(ppf, g, d_lo, d_hi, ref, t, q_d, qd_d)
+    q_d, qd_d, _ = references.derivatives(ref, t)
+    sl = sliding.sliding(pp, g, d_lo, d_hi, ref, t, q_d, qd_d)
     np.testing.assert_allclose(sl.s, 0.0, atol=1e-15)
-    gr = jax.grad(lambda q: jnp.sum(S.sliding(ppf, g, d_lo, d_hi, ref, t, q, qd_d).qdd_r))(q_d)
+    gr = jax.grad(lambda q: jnp.sum(sliding.sliding(pp, g, d_lo, d_hi, ref, t, q, qd_d).qdd_r))(q_d)
     assert np.all(np.isfinite(gr))
 
 
 def test_soft_sat_is_c1_odd_and_within_r_over_4_of_sat():
-    from ncptc_jax._numerics import sat, soft_sat
+    from ncptc_jax.laws._numerics import sat, soft_sat
 
     x = jnp.linspace(-3.0, 3.0, 60001, dtype=jnp.float64)
     for r in (0.1, 0.5):

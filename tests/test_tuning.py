@@ -8,11 +8,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tuning import cli as TC
-from tuning import tuner as T
+from ncptc_jax.tune import loop
+from ncptc_jax.tune import tuner
 
 from helpers import raw_config
-from ncptc_jax.config import validate
+from ncptc_jax.app.config import validate
 
 
 def tiny_cfg(**tun):
@@ -27,7 +27,7 @@ def tiny_cfg(**tun):
 
 def _check_against_central_differences(cost, u0, mode, h=1e-5):
     """Every element of the gradient (scalar or per-joint leaves) against central differences."""
-    v, _, g = jax.jit(T.value_and_grad(cost, mode))(u0)
+    v, _, g = jax.jit(tuner.value_and_grad(cost, mode))(u0)
     flat, unravel = jax.flatten_util.ravel_pytree(u0)
     gflat = jax.flatten_util.ravel_pytree(g)[0]
     c = jax.jit(lambda x: cost(unravel(x))[0])
@@ -42,32 +42,32 @@ def _check_against_central_differences(cost, u0, mode, h=1e-5):
 @pytest.mark.parametrize("mode,per_joint,surrogate", [("forward", False, "none"), ("reverse", False, "none"),
                                                       ("forward", True, "softsat")])
 def test_gradients_against_central_differences(mode, per_joint, surrogate):
-    cfg, b, spec, train, _ = TC.setup(tiny_cfg(per_joint=per_joint))
-    scn = T.surrogate(b.scenario, surrogate)
+    cfg, b, spec, train, _ = loop.setup(tiny_cfg(per_joint=per_joint))
+    scn = tuner.surrogate(b.scenario, surrogate)
     assert scn.controller.switch == ("softsat" if surrogate == "softsat" else "sat")
-    u0 = {k: jnp.asarray(v) for k, v in T.init_u(b.params.gains, spec).items()}
+    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(b.params.gains, spec).items()}
     assert u0["k"].shape == ((2,) if per_joint else ())
-    _check_against_central_differences(T.make_cost(scn, train, spec), u0, mode)
+    _check_against_central_differences(tuner.make_cost(scn, train, spec), u0, mode)
 
 
 def test_surrogate_swaps_only_a_sat_switch():
-    cfg, b, spec, _, _ = TC.setup(tiny_cfg())
-    assert T.surrogate(b.scenario, "none") is b.scenario
-    assert T.surrogate(b.scenario, "tanh").controller.switch == "tanh"
-    assert T.surrogate(b.scenario, "softsat").controller == dataclasses.replace(b.scenario.controller, switch="softsat")
-    cfg2, b2, _, _, _ = TC.setup(_baseline_cfg("ftsmc"))
-    assert T.surrogate(b2.scenario, "softsat") is b2.scenario  # no sat switch field: unchanged
+    cfg, b, spec, _, _ = loop.setup(tiny_cfg())
+    assert tuner.surrogate(b.scenario, "none") is b.scenario
+    assert tuner.surrogate(b.scenario, "tanh").controller.switch == "tanh"
+    assert tuner.surrogate(b.scenario, "softsat").controller == dataclasses.replace(b.scenario.controller, switch="softsat")
+    cfg2, b2, _, _, _ = loop.setup(_baseline_cfg("ftsmc"))
+    assert tuner.surrogate(b2.scenario, "softsat") is b2.scenario  # no sat switch field: unchanged
     with pytest.raises(ValueError, match="surrogate"):
-        T.surrogate(b.scenario, "sign")
+        tuner.surrogate(b.scenario, "sign")
 
 
 @pytest.mark.parametrize("scale", [-30.0, 0.0, 30.0])
 def test_constraints_hold_exactly_for_any_u(scale):
-    spec = T.TuneSpec(Tc_floor=0.4)
+    spec = tuner.TuneSpec(Tc_floor=0.4)
     rng = np.random.default_rng(0)
     for _ in range(50):
         u = {k: jnp.asarray(scale + 5 * rng.normal()) for k in ("k", "mu", "lam", "omega", "Tc", "Gamma")}
-        c = T.constrained(u, spec)
+        c = tuner.constrained(u, spec)
         iota = float(c["lam"] / (1 + c["mu"]))
         bound = 1 / (float(c["k"]) * (iota - 1)) + np.exp(float(c["lam"]) / (2 * np.e)) / float(c["k"])
         assert iota > 1
@@ -76,26 +76,26 @@ def test_constraints_hold_exactly_for_any_u(scale):
 
 
 def test_per_joint_constraints_hold_elementwise():
-    spec = T.TuneSpec(Tc_floor=0.4, per_joint=True)
+    spec = tuner.TuneSpec(Tc_floor=0.4, per_joint=True)
     rng = np.random.default_rng(1)
     for scale in (-30.0, 0.0, 30.0):
         u = {k: jnp.asarray(scale + 5 * rng.normal(size=3)) for k in ("k", "mu", "lam", "omega")}
         u.update(Tc=jnp.asarray(scale), Gamma=jnp.asarray(scale))
-        c = {k: np.asarray(v, np.float64) for k, v in T.constrained(u, spec).items()}
+        c = {k: np.asarray(v, np.float64) for k, v in tuner.constrained(u, spec).items()}
         iota = c["lam"] / (1 + c["mu"])
         bound = 1 / (c["k"] * (iota - 1)) + np.exp(c["lam"] / (2 * np.e)) / c["k"]
         assert c["k"].shape == (3,) and np.all(iota > 1) and np.all(c["omega"] >= bound * (1 - 1e-12))
-        om, io = T.margins(u, spec)
+        om, io = tuner.margins(u, spec)
         assert io == pytest.approx(float(np.min(iota - 1))) and om >= -1e-9
 
 
 def test_iterates_keep_constraints_from_adversarial_start(tmp_path):
     cfg = tiny_cfg(lr=5.0)
-    res = TC.run_tuning(cfg, tmp_path, progress=False)
+    res = loop.run_tuning(cfg, tmp_path, progress=False)
     for h in res["history"]:
         assert h["iota_margin"] > 0 and h["omega_margin"] >= -1e-9 and h["Tc"] >= 0.3
     toml_cfg = (tmp_path / "tuned.toml").read_text()
-    from ncptc_jax.config import load
+    from ncptc_jax.app.config import load
 
     p = tmp_path / "t.toml"
     p.write_text(toml_cfg)
@@ -104,9 +104,9 @@ def test_iterates_keep_constraints_from_adversarial_start(tmp_path):
 
 def test_resume_equals_uninterrupted(tmp_path):
     cfg = tiny_cfg()
-    a = TC.run_tuning(cfg, tmp_path / "a", iters=3, progress=False)
-    TC.run_tuning(cfg, tmp_path / "b", iters=2, progress=False)
-    bres = TC.run_tuning(cfg, tmp_path / "b", iters=3, resume=True, progress=False)
+    a = loop.run_tuning(cfg, tmp_path / "a", iters=3, progress=False)
+    loop.run_tuning(cfg, tmp_path / "b", iters=2, progress=False)
+    bres = loop.run_tuning(cfg, tmp_path / "b", iters=3, resume=True, progress=False)
     assert len(bres["history"]) == 3
     for ha, hb in zip(a["history"], bres["history"]):
         for k in ha:
@@ -117,21 +117,21 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 def test_resume_inside_the_black_box_equals_uninterrupted(tmp_path, monkeypatch):
     cfg = tiny_cfg(blackbox_chunk=1)
-    a = TC.run_tuning(cfg, tmp_path / "a", iters=2, progress=False)
-    real = TC.atomic_write_json
+    a = loop.run_tuning(cfg, tmp_path / "a", iters=2, progress=False)
+    real = loop.atomic_write_json
 
     def stop_after_first_chunk(path, obj):
         real(path, obj)
         if obj.get("blackbox", {}).get("done") == 2:
             raise KeyboardInterrupt  # killed right after the first chunk was checkpointed
 
-    monkeypatch.setattr(TC, "atomic_write_json", stop_after_first_chunk)
+    monkeypatch.setattr(loop, "atomic_write_json", stop_after_first_chunk)
     with pytest.raises(KeyboardInterrupt):
-        TC.run_tuning(cfg, tmp_path / "b", iters=2, progress=False)
-    monkeypatch.setattr(TC, "atomic_write_json", real)
+        loop.run_tuning(cfg, tmp_path / "b", iters=2, progress=False)
+    monkeypatch.setattr(loop, "atomic_write_json", real)
     st = json.loads((tmp_path / "b" / "checkpoint.json").read_text())
     assert st["blackbox"]["done"] == 2 < st["blackbox"]["n_eval"]
-    b = TC.run_tuning(cfg, tmp_path / "b", iters=2, resume=True, progress=False)
+    b = loop.run_tuning(cfg, tmp_path / "b", iters=2, resume=True, progress=False)
     assert b["blackbox"] == a["blackbox"] and b["history"] == a["history"]
 
 
@@ -140,7 +140,7 @@ def test_per_joint_tune_writes_per_joint_gains_and_the_torque_limit(tmp_path):
 
     cfg = tiny_cfg(per_joint=True, iters=2, tau_max=[20.0, 7.0])
     cfg["_raw"]["tuning"].update(per_joint=True, tau_max=[20.0, 7.0])
-    res = TC.run_tuning(cfg, tmp_path, progress=False)
+    res = loop.run_tuning(cfg, tmp_path, progress=False)
     assert res["tau_max"] == [20.0, 7.0] and res["heldout_tau_peak"] <= 20.0
     assert all(len(h["k"]) == 2 and h["iota_margin"] > 0 for h in res["history"])
     tuned = tomllib.loads((tmp_path / "tuned.toml").read_text())
@@ -160,26 +160,26 @@ def _baseline_cfg(name, **tun):
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_baseline_multipliers_positive_for_any_u_and_identity_at_zero(name):
-    cfg, b, spec, _, _ = TC.setup(_baseline_cfg(name))
+    cfg, b, spec, _, _ = loop.setup(_baseline_cfg(name))
     g0 = b.params.gains
-    u0 = {k: jnp.asarray(v) for k, v in T.init_u(g0, spec, name).items()}
-    same = T.apply(g0, u0, spec, name)
+    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(g0, spec, name).items()}
+    same = tuner.apply(g0, u0, spec, name)
     for a, c in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(same)):
         np.testing.assert_array_equal(a, c)
     for scale in (-40.0, 40.0):
-        g = T.apply(g0, {k: jnp.asarray(scale) for k in u0}, spec, name)
-        for k in T.BASELINE_GAINS[name]:
+        g = tuner.apply(g0, {k: jnp.asarray(scale) for k in u0}, spec, name)
+        for k in tuner.BASELINE_GAINS[name]:
             leaf = g.learn.Gamma if k == "Gamma" else getattr(g, k)
             assert np.all(np.asarray(leaf) > 0) and np.all(np.isfinite(np.asarray(leaf)))
-    assert T.margins(u0, spec, name) == (None, None)
+    assert tuner.margins(u0, spec, name) == (None, None)
 
 
 @pytest.mark.parametrize("name", ["slotine_li", "ftsmc"])
 def test_baseline_gradients_against_central_differences(name):
-    cfg, b, spec, train, _ = TC.setup(_baseline_cfg(name))
-    cost = T.make_cost(b.scenario, train, spec, name)
-    u0 = {k: jnp.asarray(v) for k, v in T.init_u(b.params.gains, spec, name).items()}
-    v, _, g = jax.jit(T.value_and_grad(cost, "forward"))(u0)
+    cfg, b, spec, train, _ = loop.setup(_baseline_cfg(name))
+    cost = tuner.make_cost(b.scenario, train, spec, name)
+    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(b.params.gains, spec, name).items()}
+    v, _, g = jax.jit(tuner.value_and_grad(cost, "forward"))(u0)
     c = jax.jit(lambda u: cost(u)[0])
     for k in u0:
         h = 1e-5
@@ -188,10 +188,10 @@ def test_baseline_gradients_against_central_differences(name):
 
 
 def test_baseline_tune_writes_a_runnable_config(tmp_path):
-    from ncptc_jax.config import validate as _validate
+    from ncptc_jax.app.config import validate as _validate
 
     cfg = _baseline_cfg("composite_learning", iters=2)
-    res = TC.run_tuning(cfg, tmp_path, progress=False)
+    res = loop.run_tuning(cfg, tmp_path, progress=False)
     assert res["controller"] == "composite_learning" and len(res["history"]) == 2
     assert all(h["omega_margin"] is None for h in res["history"])
     import tomllib
@@ -211,7 +211,7 @@ def test_tuning_gradients_on_the_mjx_plant():
     cfg = tiny_cfg(iters=2, horizon=0.02)
     cfg["plant"]["kind"] = "mjx"
     cfg["_raw"]["plant"]["kind"] = "mjx"
-    _, b, spec, train, _ = TC.setup(cfg)
+    _, b, spec, train, _ = loop.setup(cfg)
     assert type(b.scenario.plant).__name__.lower().startswith("mjx")
-    u0 = {k: jnp.asarray(v) for k, v in T.init_u(b.params.gains, spec).items()}
-    _check_against_central_differences(T.make_cost(T.surrogate(b.scenario, "softsat"), train, spec), u0, "forward")
+    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(b.params.gains, spec).items()}
+    _check_against_central_differences(tuner.make_cost(tuner.surrogate(b.scenario, "softsat"), train, spec), u0, "forward")

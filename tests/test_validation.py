@@ -7,9 +7,10 @@ import types
 import numpy as np
 import pytest
 
-from ncptc_jax import build, cli
-from ncptc_jax.config import SCHEMA, ConfigError, config_warnings, load, validate
-from ncptc_jax.io import atomic_write_json
+from ncptc_jax.app import build
+from ncptc_jax import cli
+from ncptc_jax.app.config import SCHEMA, ConfigError, config_warnings, load, validate
+from ncptc_jax.app.io import atomic_write_json
 
 from helpers import ROOT, raw_config, short_config
 

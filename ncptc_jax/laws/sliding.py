@@ -14,9 +14,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import ppf as _ppf
-from . import references as _refs
-from ._numerics import safe_pow_abs, switch_fn
+from ncptc_jax.laws import ppf as _ppf
+from ncptc_jax.laws import references
+from ncptc_jax.laws._numerics import safe_pow_abs, switch_fn
 
 
 class NFPTSMGains(NamedTuple):
@@ -67,7 +67,7 @@ class Sliding(NamedTuple):
 
 def reference_velocity(p: _ppf.PPFParams, g: NFPTSMGains, d_lo, d_hi, ref, t, q, switch="sat"):
     """qd_r(t, q) = qd_d - alpha e - phi(zeta)/beta, (n,); returns (qd_r, Transformed)."""
-    q_d, qd_d, _ = _refs.derivatives(ref, t)
+    q_d, qd_d, _ = references.derivatives(ref, t)
     e = q - q_d
     tr = _ppf.transform(p, d_lo, d_hi, t, e)
     qd_r = qd_d - tr.alpha * e - phi(g, tr.zeta, switch) / tr.beta

@@ -17,7 +17,7 @@ import math
 
 import jax.numpy as jnp
 
-from ._numerics import floored_pow, sat
+from ncptc_jax.laws._numerics import floored_pow, sat
 
 
 def predefined_time_gain(V, Tc, eta, floor):

@@ -5,7 +5,7 @@
 # the random-search chunk is raised (same candidates, hence the same results, as the
 # default chunk). Copies each case's tuning.json and log to OUT (few files: the device
 # tool brings back at most 8).
-# usage: [CASES="case1_regulation case2_tracking"] benchmarks/gpu_tune.sh WORK OUT [LIMIT_S]
+# usage: [CASES="case1_regulation case2_tracking"] tuning/gpu_tune.sh WORK OUT [LIMIT_S]
 set -u
 work=${1:?WORK}; out=${2:?OUT}; lim=${3:-280}
 mkdir -p "$work" "$out"

@@ -20,8 +20,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import linalg as LA
-from .control import predefined_time_gain
+from ncptc_jax.laws import linalg
+from ncptc_jax.laws.torque import predefined_time_gain
 
 
 class LearningGains(NamedTuple):
@@ -166,7 +166,7 @@ def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi"):
     eigh: 'jacobi' (default, fused, see linalg.eigvalsh_min) | 'lapack'."""
     Tn = theta_scale[:, None] * Theta * theta_scale[None, :]
     Tn = 0.5 * (Tn + Tn.T)
-    return jax.lax.stop_gradient(LA.eigvalsh_min(Tn, eigh))
+    return jax.lax.stop_gradient(linalg.eigvalsh_min(Tn, eigh))
 
 
 def window(ex: ExcitationState):
@@ -265,7 +265,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
         Nb = jnp.where(take, win_N, ex.N_bar)
         lam_bar = jnp.where(take, lam_win, ex.lam_bar)
         S_new, _ = jax.lax.optimization_barrier((scaled_data_matrix(g.Gamma, Th), lam_win))
-        s, U = jax.lax.cond(take, lambda: tuple(jax.lax.stop_gradient(LA.eigh(S_new, step_eigh))),
+        s, U = jax.lax.cond(take, lambda: tuple(jax.lax.stop_gradient(linalg.eigh(S_new, step_eigh))),
                             lambda: (ex.s, ex.U))
         return jnp.zeros_like(cur_T), jnp.zeros_like(cur_N), sum_T, sum_N, Th, Nb, lam_bar, lam_win, U, s
 
@@ -312,7 +312,7 @@ def spectral_step(S, c, v1, v2, quadratic=True, eigh="lapack"):
     _step_weights, via eigh. Its JVP uses the Daleckii-Krein divided differences, so
     derivatives stay finite when eigenvalues coincide (S = 0 at t = 0) where eigh's own
     JVP divides by zero. eigh: 'lapack' | 'jacobi' (linalg.eigh; static)."""
-    s, U = LA.eigh(S, eigh)
+    s, U = linalg.eigh(S, eigh)
     f1, f2 = _step_weights(s, c, quadratic)
     return U @ (f1 * (U.T @ v1) + f2 * (U.T @ v2))
 
@@ -349,7 +349,7 @@ def _spectral_jvp(s, U, c, v1, v2, dS, dc, dv1, dv2, quadratic):
 def _spectral_step_jvp(quadratic, eigh, primals, tangents):
     S, c, v1, v2 = primals
     dS, dc, dv1, dv2 = tangents
-    s, U = LA.eigh(S, eigh)
+    s, U = linalg.eigh(S, eigh)
     return _spectral_jvp(s, U, c, v1, v2, dS, dc, dv1, dv2, quadratic)
 
 

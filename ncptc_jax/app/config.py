@@ -274,7 +274,7 @@ def arm_dof(raw: dict) -> int:
     if not isinstance(model, str) or not model:
         raise ConfigError("arm.model", "required for kind = 'mjcf': a shipped model name ('vp6242', 'panda', "
                           "'two_link') or a path to an MJCF file")
-    from .arm import _model_from
+    from ncptc_jax.models.arm import _model_from
 
     try:
         m, _, _ = _model_from(model)
@@ -399,7 +399,7 @@ def _check_relations(c: dict) -> None:
             if g["omega"][i] != 0.0 and g["omega"][i] < bound:
                 raise ConfigError(f"nclptc.omega[{i}]", f"must be >= 1/(k(iota-1)) + e^(lam/2e)/k = {bound:.6g} (or 0 for omega_factor x bound); got {g['omega'][i]:g}")
     if c["arm"]["kind"] == "two_link":  # an MJCF arm's parameter count is checked in build (it loads the arm)
-        from .two_link import PARAM_NAMES
+        from ncptc_jax.models.two_link import PARAM_NAMES
 
         m = len(PARAM_NAMES)
         for field, what in (("learning.theta_hat0", "zeros"), ("controller.theta_nominal", "the true parameters' orders of magnitude")):

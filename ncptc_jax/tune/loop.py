@@ -14,12 +14,12 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from ncptc_jax import build as B
-from ncptc_jax import config as C
-from ncptc_jax import references as R
-from ncptc_jax.io import atomic_write_json, atomic_write_text
+from ncptc_jax.app import build
+from ncptc_jax.app import config
+from ncptc_jax.laws import references
+from ncptc_jax.app.io import atomic_write_json, atomic_write_text
 
-from . import tuner as T
+from ncptc_jax.tune import tuner
 
 
 def to_toml(d: dict) -> str:
@@ -52,7 +52,7 @@ def _finite_list(x):
 
 def setup(cfg):
     tc = cfg["tuning"]
-    spec = T.TuneSpec(Tc_floor=tc["Tc_floor"], w_ise=tc["w_ise"], w_effort=tc["w_effort"], w_tv=tc["w_tv"],
+    spec = tuner.TuneSpec(Tc_floor=tc["Tc_floor"], w_ise=tc["w_ise"], w_effort=tc["w_effort"], w_tv=tc["w_tv"],
                       w_barrier=tc["w_barrier"], per_joint=tc["per_joint"])
     cfg = copy.deepcopy(cfg)
     lim = np.asarray(tc["tau_max"], np.float64)
@@ -61,17 +61,17 @@ def setup(cfg):
     cfg["run"]["horizon"] = tc["horizon"]
     cfg["run"]["record_every"] = int(round(tc["horizon"] / cfg["run"]["dt"]))
     cfg["learning"]["T_e"] = min(cfg["learning"]["T_e"], tc["horizon"])
-    b = B.build(cfg, cfg["controller"]["name"])
-    q_d0 = R.derivatives(b.params.ref, jnp.asarray(0.0, b.params.q0.dtype))[0]
+    b = build.build(cfg, cfg["controller"]["name"])
+    q_d0 = references.derivatives(b.params.ref, jnp.asarray(0.0, b.params.q0.dtype))[0]
     key = jax.random.PRNGKey(tc["seed"])
     ktr, kho = jax.random.split(key)
-    train = T.make_batch(b.params, tc["batch"], ktr, tc["e0_spread"], tc["payload_spread"], q_d0)
-    held = T.make_batch(b.params, tc["heldout"], kho, tc["e0_spread"], tc["payload_spread"], q_d0)
+    train = tuner.make_batch(b.params, tc["batch"], ktr, tc["e0_spread"], tc["payload_spread"], q_d0)
+    held = tuner.make_batch(b.params, tc["heldout"], kho, tc["e0_spread"], tc["payload_spread"], q_d0)
     return cfg, b, spec, train, held
 
 
 def tuned_config(raw, u, spec, name="nclptc"):
-    c = {k: T.as_number(v) for k, v in T.constrained(u, spec, name).items()}
+    c = {k: tuner.as_number(v) for k, v in tuner.constrained(u, spec, name).items()}
     raw = copy.deepcopy(raw)
     raw.setdefault("controller", {})["name"] = name
     lim = np.asarray(raw.get("tuning", {}).get("tau_max", np.inf), np.float64)
@@ -80,7 +80,7 @@ def tuned_config(raw, u, spec, name="nclptc"):
         raw["controller"]["tau_max"] = np.broadcast_to(np.minimum(lim, old), (len(raw["initial"]["e0"]),)).tolist()
     if name != "nclptc":
         sec = raw.setdefault(name, {})
-        defaults = C.SCHEMA[name]
+        defaults = config.SCHEMA[name]
         for k, mult in c.items():
             v = sec.get(k, defaults[k][1])
             sec[k] = [float(x) * mult for x in v] if isinstance(v, (list, tuple)) else float(v) * mult
@@ -102,15 +102,15 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     tc = cfg["tuning"]
     iters = iters or tc["iters"]  # stop after this many iterations (the schedule spans tuning.iters)
     scn = b.scenario
-    cost_tr = jax.jit(T.make_cost(scn, train, spec, name))
-    cost_ho = jax.jit(T.make_cost(scn, held, spec, name))
-    gscn = T.surrogate(scn, tc["grad_surrogate"])  # gradients of the smooth surrogate (tuner docstring)
+    cost_tr = jax.jit(tuner.make_cost(scn, train, spec, name))
+    cost_ho = jax.jit(tuner.make_cost(scn, held, spec, name))
+    gscn = tuner.surrogate(scn, tc["grad_surrogate"])  # gradients of the smooth surrogate (tuner docstring)
     use_sur = gscn is not scn
-    vg = jax.jit(T.value_and_grad(T.make_cost(gscn, train, spec, name), tc["grad_mode"]))
+    vg = jax.jit(tuner.value_and_grad(tuner.make_cost(gscn, train, spec, name), tc["grad_mode"]))
     sched = optax.cosine_decay_schedule(tc["lr"], max(tc["iters"], 1), alpha=0.1)
     # a step whose cost or gradient is not finite (a diverged rollout) is skipped
     opt = optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(tc["clip"]), optax.adam(sched)), 10**9)
-    u0 = {k: jnp.asarray(v, b.dtype) for k, v in T.init_u(b.params.gains, spec, name).items()}
+    u0 = {k: jnp.asarray(v, b.dtype) for k, v in tuner.init_u(b.params.gains, spec, name).items()}
     ckpt = out / "checkpoint.json"
     if resume and ckpt.exists():
         st = json.loads(ckpt.read_text())
@@ -134,19 +134,19 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         if use_sur:
             sur = {"surrogate_cost": float(v) if np.isfinite(float(v)) else None}
             v = cost_tr(u)[0]
-        om, io = T.margins(u, spec, name)
+        om, io = tuner.margins(u, spec, name)
         history.append({"iter": it, "cost": float(v) if np.isfinite(float(v)) else None, **sur,
-                        **{k: T.as_number(x) for k, x in T.constrained(u, spec, name).items()},
+                        **{k: tuner.as_number(x) for k, x in tuner.constrained(u, spec, name).items()},
                         "omega_margin": om, "iota_margin": io})
         if np.isfinite(float(v)) and (best is None or float(v) < best["cost"]):
             # the selected iterate: lowest true training cost seen (never the held-out batch)
-            best = {"iter": it, "cost": float(v), "u": {k: T.as_number(x) for k, x in u.items()}}
+            best = {"iter": it, "cost": float(v), "u": {k: tuner.as_number(x) for k, x in u.items()}}
         upd, opt_state = opt.update(g, opt_state, u)
         u = optax.apply_updates(u, upd)
         rollouts += per_iter
         bar.set_postfix(cost=f"{float(v):.4g}")
         leaves = jax.tree_util.tree_leaves(opt_state)
-        atomic_write_json(ckpt, {"iter": it + 1, "u": {k: T.as_number(x) for k, x in u.items()},
+        atomic_write_json(ckpt, {"iter": it + 1, "u": {k: tuner.as_number(x) for k, x in u.items()},
                                  "opt_leaves": [_finite_list(x) for x in leaves], "history": history,
                                  "rollouts_used": rollouts, "best": best})
     wall = time.perf_counter() - t0
@@ -176,7 +176,7 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     if chunk == 1:  # one candidate a call: the training-cost program already compiled above
         cost_many = lambda U: jnp.stack([cost_tr(jax.tree_util.tree_map(lambda x: x[0], U))[0]])
     else:  # candidates x batch in one vmapped call (for a GPU)
-        cost_many = jax.jit(jax.vmap(lambda uu: T.make_cost(scn, train, spec, name)(uu)[0]))
+        cost_many = jax.jit(jax.vmap(lambda uu: tuner.make_cost(scn, train, spec, name)(uu)[0]))
     bar = tqdm(total=n_eval, initial=bb["done"], desc="random search", disable=not progress)
     while bb["done"] < n_eval:
         lo = bb["done"]
@@ -207,9 +207,9 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         "wall_time_s": wall, "total_wall_s": time.perf_counter() - t_start,
         "device": str(jax.devices()[0].device_kind),
         "blackbox": {"method": "random_search", "rollouts_used": n_eval * tc["batch"], "heldout_cost": fin(bb_ho),
-                     "train_cost": fin(best_c), "gains": {k: T.as_number(x) for k, x in T.constrained(best_u, spec, name).items()}},
+                     "train_cost": fin(best_c), "gains": {k: tuner.as_number(x) for k, x in tuner.constrained(best_u, spec, name).items()}},
         "controller": name,
-        "final_gains": {k: T.as_number(x) for k, x in T.constrained(u, spec, name).items()},
+        "final_gains": {k: tuner.as_number(x) for k, x in tuner.constrained(u, spec, name).items()},
     }
     atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u, spec, name)))
     atomic_write_json(out / "tuning.json", result)
@@ -217,9 +217,9 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
 
 
 def main(args):
-    cfg = C.load(args.config)
+    cfg = config.load(args.config)
     if getattr(args, "controller", None):
-        cfg["controller"]["name"] = C.check_controller(args.controller)
+        cfg["controller"]["name"] = config.check_controller(args.controller)
     res = run_tuning(cfg, Path(args.out), resume=args.resume, iters=args.iters)
     print(f"train {res['train_initial_cost']} -> {res['train_final_cost']}; held-out "
           f"{res['heldout_initial_cost']} -> {res['heldout_final_cost']} "

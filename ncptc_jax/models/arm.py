@@ -40,9 +40,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from . import spatial as SP
+from ncptc_jax.models import spatial
 
-MODELS = Path(__file__).resolve().parent / "models"
+MODELS = Path(__file__).resolve().parent  # the shipped MJCF files sit beside this module
 
 
 def _quat_to_mat(q):
@@ -89,7 +89,7 @@ class MJCFArm:
     theta_base: np.ndarray
     param_names_full: tuple
     qpos0: np.ndarray
-    tree: SP.Tree
+    tree: spatial.Tree
 
     @property
     def m(self) -> int:
@@ -196,11 +196,11 @@ class MJCFArm:
     def full_regressor(self, q, qd, v, a):
         """(n, m_full) Y with Y pi = H a + C(q, qd) v + D qd + g (Christoffel C), exact;
         recursive spatial algebra (spatial.regressors)."""
-        return SP.regressors(self.tree, q, qd, v, a, split=False)[0]
+        return spatial.regressors(self.tree, q, qd, v, a, split=False)[0]
 
     def full_split_regressor(self, q, qd):
         """(Y1, Y2) over all parameters: Y1 pi = H qd, Y2 pi = -C^T qd + D qd + g."""
-        _, Y1, Y2 = SP.regressors(self.tree, q, qd, qd, jnp.zeros_like(q))
+        _, Y1, Y2 = spatial.regressors(self.tree, q, qd, qd, jnp.zeros_like(q))
         return Y1, Y2
 
     def split_regressor(self, q, qd):
@@ -213,7 +213,7 @@ class MJCFArm:
     def regressors(self, q, qd, v, a):
         """(Y, Y1, Y2) (n, r) over the base parameters in one pass (shared kinematics)."""
         idx = np.asarray(self.base_idx)
-        return tuple(x[:, idx] for x in SP.regressors(self.tree, q, qd, v, a))
+        return tuple(x[:, idx] for x in spatial.regressors(self.tree, q, qd, v, a))
 
     def inverse_dynamics(self, pi, q, qd, v, a):
         """H(q) a + C(q, qd) v + D qd + g(q), (n,)."""
@@ -225,11 +225,11 @@ class MJCFArm:
 
     def mass_matrix(self, theta_base, q):
         """H(q) (n, n) at base parameters theta_base (r,) (spatial.mass_matrix)."""
-        return SP.mass_matrix(self.tree, self._expand(theta_base), q)
+        return spatial.mass_matrix(self.tree, self._expand(theta_base), q)
 
     def bias(self, theta_base, q, qd):
         """C(q, qd) qd + D qd + g(q) (n,) at base parameters theta_base (RNEA)."""
-        return SP.bias(self.tree, self._expand(theta_base), q, qd)
+        return spatial.bias(self.tree, self._expand(theta_base), q, qd)
 
 
 def _model_from(source):
@@ -343,7 +343,7 @@ def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
         bn = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}"
         names += [f"{bn}.{k}" for k in ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Ixz", "Iyy", "Iyz", "Izz")]
     names += [f"armature{j}" for j in range(n)] + [f"damping{j}" for j in range(n)]
-    tree = SP.Tree.make([p - 1 for p in parent], bpos, brot,
+    tree = spatial.Tree.make([p - 1 for p in parent], bpos, brot,
                         [{None: 0, "hinge": 1, "slide": 2}[t] for t in jtype], jdof, jaxis, jpos, m.opt.gravity)
     proto = MJCFArm(xml, name, n, tuple(parent), np.array(bpos), np.array(brot), tuple(jdof), tuple(jtype),
                     np.array(jaxis), np.array(jpos), np.array(m.opt.gravity), theta_full,

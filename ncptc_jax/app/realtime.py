@@ -43,10 +43,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from . import build as _build
-from . import ppf as _ppf
-from . import references as R
-from . import rollout as RO
+from ncptc_jax.app import build as _build
+from ncptc_jax.laws import ppf as _ppf
+from ncptc_jax.laws import references
+from ncptc_jax.sim import rollout
 
 
 def single_thread_cpu_flags() -> str:
@@ -238,7 +238,7 @@ def mujoco_robot(cfg, built):
     """(MjModel, MjData) of the configured arm for MuJoCo's C engine, at the built initial state."""
     import mujoco
 
-    from .mjcf import mj_model_for
+    from ncptc_jax.models.mjcf import mj_model_for
 
     arm, _, phys = _build.make_arm(cfg)
     m = mj_model_for(cfg, phys, arm)
@@ -291,7 +291,7 @@ def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us
 def loop_metrics(rt: RealTimeController, rec: dict):
     """metrics.json content of a loop run, with the rollout's own streaming metrics
     (rollout.update_metrics) scanned over the recorded samples: the same definitions."""
-    from . import metrics as _metrics
+    from ncptc_jax.sim import metrics as _metrics
 
     b = rt.built
     p = b.params
@@ -300,23 +300,23 @@ def loop_metrics(rt: RealTimeController, rec: dict):
     q = jnp.asarray(rec["q"], dtype)
     qd = jnp.asarray(rec["qd"], dtype)
     tau = jnp.asarray(rec["tau"], dtype)
-    q_d, qd_d, _ = jax.vmap(lambda tt: R.derivatives(p.ref, tt))(t)
+    q_d, qd_d, _ = jax.vmap(lambda tt: references.derivatives(p.ref, tt))(t)
     e0 = q[0] - q_d[0]
     d_lo, d_hi = _ppf.bounds_from_initial_error(p.ppf, e0)
 
     def body(c, x):
         met, tau_prev, k = c
         tt, qq, qqd, qq_d, ta, ie = x
-        met, tr, tau_safe = RO.update_metrics(p.ppf, met, d_lo, d_hi, tt, k, qq, qqd, qq_d, ta, tau_prev, ie, rt.dt)
+        met, tr, tau_safe = rollout.update_metrics(p.ppf, met, d_lo, d_hi, tt, k, qq, qqd, qq_d, ta, tau_prev, ie, rt.dt)
         return (met, tau_safe, k + 1), (d_lo * tr.chi, d_hi * tr.chi)
 
-    (met, _, _), (lower, upper) = jax.lax.scan(body, (RO.init_metrics(rt.n, dtype), jnp.zeros(rt.n, dtype),
+    (met, _, _), (lower, upper) = jax.lax.scan(body, (rollout.init_metrics(rt.n, dtype), jnp.zeros(rt.n, dtype),
                                                       jnp.int32(0)),
                                           (t, q, qd, q_d, tau, jnp.asarray(rec["ie_time"], dtype)))
     th = rec["theta_hat"] if rt.m else np.zeros((len(rec["t"]), 0))
-    record = RO.Record(np.asarray(t), np.asarray(q), np.asarray(qd), np.asarray(q_d), np.asarray(qd_d),
+    record = rollout.Record(np.asarray(t), np.asarray(q), np.asarray(qd), np.asarray(q_d), np.asarray(qd_d),
                        np.asarray(tau), th, np.asarray(lower), np.asarray(upper), rec["lambda_min"])
-    traj = RO.Trajectory(record, jax.tree_util.tree_map(np.asarray, met), th[-1])
+    traj = rollout.Trajectory(record, jax.tree_util.tree_map(np.asarray, met), th[-1])
     horizon = len(rec["t"]) * rt.dt
     out = _metrics.compute(traj, b.theta, horizon, b.Tf_bound, np.asarray(d_lo), np.asarray(d_hi),
                            np.asarray(p.ppf.chi_inf), learns=b.scenario.controller.learns)

@@ -6,12 +6,12 @@ from typing import Any, NamedTuple
 
 import jax
 
-from . import learning as L
-from . import references as R
-from .control import nclptc_torque
-from .controller import StepInfo
-from .ppf import PPFParams, bounds_from_initial_error
-from .sliding import NFPTSMGains, sliding
+from ncptc_jax.laws import learning
+from ncptc_jax.laws import references
+from ncptc_jax.laws.torque import nclptc_torque
+from ncptc_jax.controllers.base import StepInfo
+from ncptc_jax.laws.ppf import PPFParams, bounds_from_initial_error
+from ncptc_jax.laws.sliding import NFPTSMGains, sliding
 
 
 class NCLPTCGains(NamedTuple):
@@ -36,15 +36,15 @@ class NCLPTCGains(NamedTuple):
     kappa_cap: jax.Array
     tau_max: jax.Array
     theta_hat0: jax.Array
-    learn: L.LearningGains
+    learn: learning.LearningGains
 
 
 class NCLPTCState(NamedTuple):
     theta_hat: jax.Array  # (m,)
     d_lo: jax.Array  # (n,)
     d_hi: jax.Array  # (n,)
-    filt: L.FilterState
-    exc: L.ExcitationState
+    filt: learning.FilterState
+    exc: learning.ExcitationState
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,13 +77,13 @@ class NCLPTC:
 
     @property
     def block_steps(self) -> int:
-        return L.block_steps(self.t_d, self.blocks, self.dt)
+        return learning.block_steps(self.t_d, self.blocks, self.dt)
 
     def init(self, g: NCLPTCGains, t0, q0, qd0, ref) -> NCLPTCState:
-        q_d, _, _ = R.derivatives(ref, t0)
+        q_d, _, _ = references.derivatives(ref, t0)
         d_lo, d_hi = bounds_from_initial_error(g.ppf, q0 - q_d)
-        filt = L.filter_init(self.arm, q0, qd0)
-        exc = L.excitation_init(self.arm.m, self.blocks, q0.dtype)
+        filt = learning.filter_init(self.arm, q0, qd0)
+        exc = learning.excitation_init(self.arm.m, self.blocks, q0.dtype)
         return NCLPTCState(g.theta_hat0, d_lo, d_hi, filt, exc)
 
     def step(self, g: NCLPTCGains, st: NCLPTCState, t, q, qd, ref):
@@ -92,14 +92,14 @@ class NCLPTC:
             sl = sliding(g.ppf, g.smc, st.d_lo, st.d_hi, ref, t, q, qd, self.switch)
         with jax.named_scope("nclptc_regressor"):
             Y = arm.regressor(q, qd, sl.qd_r, sl.qdd_r)
-            Y1, Y2 = L.split_regressor(arm, q, qd)
-            filt = L.filter_advance(g.learn.a, dt, st.filt, Y1, Y2)
-            Wf = L.filtered_regressor(g.learn.a, filt, Y1)
+            Y1, Y2 = learning.split_regressor(arm, q, qd)
+            filt = learning.filter_advance(g.learn.a, dt, st.filt, Y1, Y2)
+            Wf = learning.filtered_regressor(g.learn.a, filt, Y1)
         with jax.named_scope("nclptc_learning"):
-            exc = L.excitation_step(g.learn, st.exc, Wf, filt.tauf, t, dt, self.block_steps,
+            exc = learning.excitation_step(g.learn, st.exc, Wf, filt.tauf, t, dt, self.block_steps,
                                     self.freeze, self.monitor, refresh=self.refresh, step_eigh=self.eigh)
             if self.learn:
-                theta_hat, _ = L.composite_update(g.learn, st.theta_hat, exc.Theta_bar, exc.N_bar, Y,
+                theta_hat, _ = learning.composite_update(g.learn, st.theta_hat, exc.Theta_bar, exc.N_bar, Y,
                                                   sl.sigma, dt, self.learning_step, self.eigh,
                                                   (exc.U, exc.s) if self.refresh == "block" else None)
             else:
@@ -107,6 +107,6 @@ class NCLPTC:
         with jax.named_scope("nclptc_torque"):
             tau, _ = nclptc_torque(Y, theta_hat, sl.sigma, sl.s, g.Gamma_s, g.Tc, g.eta, g.Lambda, g.k0,
                                    g.K_r, g.delta_r, g.kappa_cap, g.tau_max, dt)
-        filt = L.filter_commit(filt, tau)
+        filt = learning.filter_commit(filt, tau)
         info = StepInfo(theta_hat, exc.lam_bar, exc.ie_time)
         return tau, NCLPTCState(theta_hat, st.d_lo, st.d_hi, filt, exc), info

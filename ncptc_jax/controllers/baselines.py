@@ -33,11 +33,11 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import learning as L
-from . import references as R
-from ._numerics import safe_pow_abs, sat
-from .controller import StepInfo
-from .ppf import PPFParams, bounds_from_initial_error, transform
+from ncptc_jax.laws import learning
+from ncptc_jax.laws import references
+from ncptc_jax.laws._numerics import safe_pow_abs, sat
+from ncptc_jax.controllers.base import StepInfo
+from ncptc_jax.laws.ppf import PPFParams, bounds_from_initial_error, transform
 
 
 def sig(x, p):
@@ -64,7 +64,7 @@ def _implicit_data_step(ctrl, Gamma, theta_b, exc, c, quadratic: bool):
     (z' = kappa (G^1/2 N - S z) in z = G^-1/2 theta). With refresh='block' it reuses the
     eigendecomposition kept in the excitation state (no eigensolve per step)."""
     cache = (exc.U, exc.s) if ctrl.refresh == "block" else None
-    return L.implicit_data_step(Gamma, exc.Theta_bar, c, theta_b / jnp.sqrt(Gamma), exc.N_bar, quadratic,
+    return learning.implicit_data_step(Gamma, exc.Theta_bar, c, theta_b / jnp.sqrt(Gamma), exc.N_bar, quadratic,
                                 ctrl.eigh, cache)
 
 
@@ -75,7 +75,7 @@ class _CompositeData:
 
     @property
     def block_steps(self):
-        return L.block_steps(self.t_d, self.blocks, self.dt)
+        return learning.block_steps(self.t_d, self.blocks, self.dt)
 
     def init(self, g, t0, q0, qd0, ref):
         return _cl_init(self.arm, self.blocks, g.theta_hat0, q0, qd0)
@@ -83,19 +83,19 @@ class _CompositeData:
 
 class CLState(NamedTuple):
     theta_hat: jax.Array
-    filt: L.FilterState
-    exc: L.ExcitationState
+    filt: learning.FilterState
+    exc: learning.ExcitationState
 
 
 def _cl_init(arm, blocks, theta0, q0, qd0):
-    return CLState(theta0, L.filter_init(arm, q0, qd0), L.excitation_init(arm.m, blocks, q0.dtype))
+    return CLState(theta0, learning.filter_init(arm, q0, qd0), learning.excitation_init(arm.m, blocks, q0.dtype))
 
 
 def _cl_data(ctrl, lg, st: CLState, t, q, qd):
-    Y1, Y2 = L.split_regressor(ctrl.arm, q, qd)
-    filt = L.filter_advance(lg.a, ctrl.dt, st.filt, Y1, Y2)
-    Wf = L.filtered_regressor(lg.a, filt, Y1)
-    exc = L.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True,
+    Y1, Y2 = learning.split_regressor(ctrl.arm, q, qd)
+    filt = learning.filter_advance(lg.a, ctrl.dt, st.filt, Y1, Y2)
+    Wf = learning.filtered_regressor(lg.a, filt, Y1)
+    exc = learning.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True,
                             refresh=ctrl.refresh, step_eigh=ctrl.eigh)
     return filt, exc
 
@@ -131,7 +131,7 @@ class FTSMC:
 
     def step(self, g: FTSMCGains, st, t, q, qd, ref):
         def qdr(tt, qq):
-            q_d, qd_d, _ = R.derivatives(ref, tt)
+            q_d, qd_d, _ = references.derivatives(ref, tt)
             e = qq - q_d
             return qd_d - g.Ka * sig(e, g.r) - g.Kb * sig_smooth(e, g.p, g.delta), e
 
@@ -173,13 +173,13 @@ class FTSMPPC:
     learns: bool = False
 
     def init(self, g, t0, q0, qd0, ref):
-        q_d, _, _ = R.derivatives(ref, t0)
+        q_d, _, _ = references.derivatives(ref, t0)
         d_lo, d_hi = bounds_from_initial_error(g.ppf, q0 - q_d)
         return PPCState(g.theta_nom, d_lo, d_hi)
 
     def step(self, g: FTSMPPCGains, st, t, q, qd, ref):
         def qdr(tt, qq):
-            q_d, qd_d, _ = R.derivatives(ref, tt)
+            q_d, qd_d, _ = references.derivatives(ref, tt)
             e = qq - q_d
             tr = transform(g.ppf, st.d_lo, st.d_hi, tt, e)
             z = tr.zeta
@@ -209,7 +209,7 @@ class GCLFTCGains(NamedTuple):
     eps_gain: jax.Array
     theta_hat0: jax.Array
     tau_max: jax.Array
-    learn: L.LearningGains
+    learn: learning.LearningGains
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,7 +226,7 @@ class GCLFTC(_CompositeData):
 
     def step(self, g: GCLFTCGains, st: CLState, t, q, qd, ref):
         def qdr(tt, qq):
-            q_d, qd_d, _ = R.derivatives(ref, tt)
+            q_d, qd_d, _ = references.derivatives(ref, tt)
             e = qq - q_d
             return qd_d - g.Ka * sig(e, g.r) - g.Kb * sig_smooth(e, g.p, g.delta), e
 
@@ -238,11 +238,11 @@ class GCLFTC(_CompositeData):
         V = 0.5 * jnp.sum(eps**2 / g.learn.Gamma)
         c = self.dt * g.eps_gain * (g.k1 + g.k2 * V)
         b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
-        theta = L.project(g.learn, _implicit_data_step(self, g.learn.Gamma, b, exc, c, True))
+        theta = learning.project(g.learn, _implicit_data_step(self, g.learn.Gamma, b, exc, c, True))
         Vs = 0.5 * s**2 / g.Gamma_s
         kap = jnp.minimum(g.k1 + g.k2 * Vs, g.kappa_cap / self.dt) + g.k0
         tau = jnp.clip(Y @ theta - kap * g.Lambda * s, -g.tau_max, g.tau_max)
-        filt = L.filter_commit(filt, tau)
+        filt = learning.filter_commit(filt, tau)
         return tau, CLState(theta, filt, exc), StepInfo(theta, exc.lam_bar, exc.ie_time)
 
 
@@ -254,7 +254,7 @@ class SlotineLiGains(NamedTuple):
     theta_hat0: jax.Array
     tau_max: jax.Array
     kappa: jax.Array  # data-term gain (composite learning only; 0 gives Slotine-Li)
-    learn: L.LearningGains
+    learn: learning.LearningGains
 
 
 @dataclasses.dataclass(frozen=True)
@@ -274,7 +274,7 @@ class SlotineLi(_CompositeData):
 
     def step(self, g: SlotineLiGains, st: CLState, t, q, qd, ref):
         def qdr(tt, qq):
-            q_d, qd_d, _ = R.derivatives(ref, tt)
+            q_d, qd_d, _ = references.derivatives(ref, tt)
             e = qq - q_d
             return qd_d - g.Lambda_e * e, e
 
@@ -288,7 +288,7 @@ class SlotineLi(_CompositeData):
         else:
             filt, exc = st.filt, st.exc
             theta = b
-        theta = L.project(g.learn, theta)
+        theta = learning.project(g.learn, theta)
         tau = jnp.clip(Y @ theta - g.KD * g.Lambda * s, -g.tau_max, g.tau_max)
-        filt = L.filter_commit(filt, tau)
+        filt = learning.filter_commit(filt, tau)
         return tau, CLState(theta, filt, exc), StepInfo(theta, exc.lam_bar, exc.ie_time)

@@ -21,8 +21,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import ppf as _ppf
-from . import references as R
+from ncptc_jax.laws import ppf as _ppf
+from ncptc_jax.laws import references
 
 
 class Faults(NamedTuple):
@@ -182,7 +182,7 @@ def _step(scn: Scenario, p: RolloutParams, c: _Carry):
     new_plant = plant.step(pp, c.plant, tau_app + _disturbance(p.faults, c.t), dt)
 
     # metrics against the true (noise-free) state
-    q_d, qd_d, _ = R.derivatives(p.ref, c.t)
+    q_d, qd_d, _ = references.derivatives(p.ref, c.t)
     met, tr, tau_safe = update_metrics(p.ppf, c.met, c.d_lo, c.d_hi, c.t, c.k, q, qd, q_d, tau_app, c.tau_prev,
                                        info.ie_time, dt)
     rec = Record(c.t, q, qd, q_d, qd_d, tau_app, info.theta_hat, c.d_lo * tr.chi, c.d_hi * tr.chi,
@@ -198,7 +198,7 @@ def init_carry(scn: Scenario, p: RolloutParams) -> _Carry:
     dtype = p.q0.dtype
     n = p.q0.shape[0]
     t0 = jnp.asarray(0.0, dtype)
-    q_d0, _, _ = R.derivatives(p.ref, t0)
+    q_d0, _, _ = references.derivatives(p.ref, t0)
     d_lo, d_hi = _ppf.bounds_from_initial_error(p.ppf, p.q0 - q_d0)
     z = jnp.zeros((n,), dtype)
     met = init_metrics(n, dtype)

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import mujoco
 
-from . import plants as P
-from . import two_link as TL
+from ncptc_jax.models import plants
+from ncptc_jax.models import two_link
 
 
 def mj_model_for(cfg, phys, arm=None) -> mujoco.MjModel:
     """The MjModel of the configured arm, with the control period as timestep and RK4."""
     if cfg["arm"]["kind"] == "two_link":
-        m = mujoco.MjModel.from_xml_string(TL.mjcf(phys))
+        m = mujoco.MjModel.from_xml_string(two_link.mjcf(phys))
     else:
         m = mujoco.MjModel.from_xml_string(arm.xml)
         m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
@@ -33,4 +33,4 @@ def mjx_plant(arm, cfg, phys, dtype):
     m = mj_model_for(cfg, phys, arm)
     mx = mjx.put_model(m, impl="jax")
     d = mjx.make_data(mx)
-    return P.MJXPlant(template=d, dtype=dtype, model=mx), P.mjx_params(mx)
+    return plants.MJXPlant(template=d, dtype=dtype, model=mx), plants.mjx_params(mx)

@@ -10,23 +10,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import baselines as B
-from . import learning as L
-from . import nclptc as NC
-from . import plants as P
-from . import references as R
-from . import rollout as RO
-from . import two_link as TL
-from .config import SCHEMA, ConfigError, check_controller
-from .ppf import PPFParams
-from .sliding import NFPTSMGains, omega_bound
+from ncptc_jax.controllers import baselines
+from ncptc_jax.laws import learning
+from ncptc_jax.controllers import nclptc
+from ncptc_jax.models import plants
+from ncptc_jax.laws import references
+from ncptc_jax.sim import rollout
+from ncptc_jax.models import two_link
+from ncptc_jax.app.config import SCHEMA, ConfigError, check_controller
+from ncptc_jax.laws.ppf import PPFParams
+from ncptc_jax.laws.sliding import NFPTSMGains, omega_bound
 
 CONTROLLERS = SCHEMA["controller"]["name"][2]  # the config's list: one source of truth
 
 
 class Built(NamedTuple):
-    scenario: RO.Scenario
-    params: RO.RolloutParams
+    scenario: rollout.Scenario
+    params: rollout.RolloutParams
     arm: Any
     theta: np.ndarray  # true parameters, (m,)
     param_names: tuple
@@ -93,12 +93,12 @@ def make_arm(cfg):
     """(arm, theta_true (m,) float64, plant)."""
     a = cfg["arm"]
     if a["kind"] == "two_link":
-        phys = TL.TwoLinkPhysical(a["m1"], a["m2"], a["l1"], a["l2"], a["lc1"], a["lc2"], a["I1"], a["I2"],
+        phys = two_link.TwoLinkPhysical(a["m1"], a["m2"], a["l1"], a["l2"], a["lc1"], a["lc2"], a["I1"], a["I2"],
                                   a["f1"], a["f2"], a["g"])
-        arm = TL.TwoLinkArm(l1=a["l1"], l2=a["l2"])
-        theta = TL.theta_from_physical(phys)
+        arm = two_link.TwoLinkArm(l1=a["l1"], l2=a["l2"])
+        theta = two_link.theta_from_physical(phys)
         return arm, theta, phys
-    from .arm import load_arm
+    from ncptc_jax.models.arm import load_arm
 
     arm = load_arm(a["model"])
     return arm, np.asarray(arm.theta_base), None
@@ -118,12 +118,12 @@ def make_reference(cfg, dtype):
     r = cfg["reference"]
     f = lambda v: jnp.asarray(v, dtype)
     if r["kind"] == "steps":
-        return R.StepReference(f(r["times"]), f(r["levels"]), f(r["wn"]))
+        return references.StepReference(f(r["times"]), f(r["levels"]), f(r["wn"]))
     if r["kind"] == "circle":
         a = cfg["arm"]
-        return R.CircleReference(f(r["center"]), f(r["radius"]), f(2 * math.pi / r["period"]), f(r["phase"]),
+        return references.CircleReference(f(r["center"]), f(r["radius"]), f(2 * math.pi / r["period"]), f(r["phase"]),
                                  f(a["l1"]), f(a["l2"]), f(r["elbow"]))
-    return R.SinesReference(f(r["offset"]), f(r["amp"]), f(r["freq"]), f(r["phases"]))
+    return references.SinesReference(f(r["offset"]), f(r["amp"]), f(r["freq"]), f(r["phases"]))
 
 
 def make_ppf(cfg, dtype):
@@ -143,7 +143,7 @@ def learning_gains(cfg, scale, dtype, m):
     nc = cfg["nclptc"]
     Tc = nc["Tc"] if nc["Tc"] is not None else 0.8
     eta = nc["eta"] if nc["eta"] is not None else 0.5
-    return L.LearningGains(f(Gamma), f(lc["a"]), f(lc["T_e"]), f(lc["sigma"]), f(scale), f(lower), f(upper),
+    return learning.LearningGains(f(Gamma), f(lc["a"]), f(lc["T_e"]), f(lc["sigma"]), f(scale), f(lower), f(upper),
                            f(Tc), f(eta), f(lc["v_floor"]), f(lc["eps_gain"]))
 
 
@@ -199,38 +199,38 @@ def make_controller(name, cfg, arm, theta_true, dtype):
         bound = np.asarray(omega_bound(k, lam, mu))
         omega = np.where(g["omega"] > 0, g["omega"], g["omega_factor"] * bound)
         smc = NFPTSMGains(f(k), f(lam), f(mu), f(omega), f(g["Ts"]), f(g["delta"]))
-        gains = NC.NCLPTCGains(make_ppf(cfg, dtype), smc, f(g["Tc"]), f(g["eta"]), f(g["Gamma_s"]), Lam, f(damping_floor(cfg, n)),
+        gains = nclptc.NCLPTCGains(make_ppf(cfg, dtype), smc, f(g["Tc"]), f(g["eta"]), f(g["Gamma_s"]), Lam, f(damping_floor(cfg, n)),
                                f(g["K_r"]), f(g["delta_r"]), f(g["kappa_cap"]), tau_max, theta0,
                                learning_gains(cfg, scale, dtype, m))
-        ctrl = NC.NCLPTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], switch=g["switch"], learning_step=lc["step"],
+        ctrl = nclptc.NCLPTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], switch=g["switch"], learning_step=lc["step"],
                          freeze=lc["freeze"], learn=lc["learn"], monitor=lc["monitor"],
                          eigh=lc["eigh"], refresh=lc["refresh"])
         return ctrl, gains
     if name == "ftsmc":
         g = cfg["ftsmc"]
-        gains = B.FTSMCGains(f(g["p"]), f(g["r"]), f(g["k"]), f(g["delta"]), f(g["sigma"]), f(g["Ka"]), f(g["Kb"]),
+        gains = baselines.FTSMCGains(f(g["p"]), f(g["r"]), f(g["k"]), f(g["delta"]), f(g["sigma"]), f(g["Ka"]), f(g["Kb"]),
                              f(g["Kc"]), Lam, f(scale), tau_max)
-        return B.FTSMC(arm, dt), gains
+        return baselines.FTSMC(arm, dt), gains
     if name == "ftsmppc":
         g = cfg["ftsmppc"]
-        gains = B.FTSMPPCGains(make_ppf(cfg, dtype), f(g["r"]), f(g["p"]), f(g["k"]), f(g["sigma"]), f(g["delta"]),
+        gains = baselines.FTSMPPCGains(make_ppf(cfg, dtype), f(g["r"]), f(g["p"]), f(g["k"]), f(g["sigma"]), f(g["delta"]),
                                f(g["K0"]), f(g["K1"]), f(g["K2"]), Lam, f(scale), tau_max)
-        return B.FTSMPPC(arm, dt), gains
+        return baselines.FTSMPPC(arm, dt), gains
     lg = learning_gains(cfg, scale, dtype, m)
     nc = cfg["nclptc"]
     k0 = damping_floor(cfg, n)
     if name == "gclftc":
         g = cfg["gclftc"]
-        gains = B.GCLFTCGains(f(g["p"]), f(g["r"]), f(cfg["ftsmc"]["delta"]), f(g["Ka"]), f(g["Kb"]), f(g["k1"]),
+        gains = baselines.GCLFTCGains(f(g["p"]), f(g["r"]), f(cfg["ftsmc"]["delta"]), f(g["Ka"]), f(g["Kb"]), f(g["k1"]),
                               f(g["k2"]), f(k0), f(np.ones(n)), Lam, f(nc["kappa_cap"]), f(g["eps_gain"]), theta0,
                               tau_max, lg)
-        return B.GCLFTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"], eigh=lc["eigh"],
+        return baselines.GCLFTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"], eigh=lc["eigh"],
                         refresh=lc["refresh"]), gains
     g = cfg[name]  # slotine_li or composite_learning (the name was checked above)
     lg = lg._replace(Gamma=f(g["Gamma"] * scale**2))
     kappa = g.get("kappa", 0.0) if name == "composite_learning" else 0.0
-    gains = B.SlotineLiGains(f(g["Lambda_e"]), f(g["KD"]), Lam, theta0, tau_max, f(kappa), lg)
-    ctrl = B.SlotineLi(arm, dt, composite=(name == "composite_learning"), t_d=lc["t_d"], blocks=lc["blocks"],
+    gains = baselines.SlotineLiGains(f(g["Lambda_e"]), f(g["KD"]), Lam, theta0, tau_max, f(kappa), lg)
+    ctrl = baselines.SlotineLi(arm, dt, composite=(name == "composite_learning"), t_d=lc["t_d"], blocks=lc["blocks"],
                        freeze=lc["freeze"], name=name, eigh=lc["eigh"],
                        refresh=lc["refresh"])
     return ctrl, gains
@@ -239,8 +239,8 @@ def make_controller(name, cfg, arm, theta_true, dtype):
 def make_plant(cfg, arm, phys, dtype):
     """(plant, params) for the closed form (params = theta) or MJX (params = mjx.Model)."""
     if cfg["plant"]["kind"] == "closed_form":
-        return P.ClosedFormPlant(arm, cfg["plant"]["integrator"]), None
-    from .mjcf import mjx_plant
+        return plants.ClosedFormPlant(arm, cfg["plant"]["integrator"]), None
+    from ncptc_jax.models.mjcf import mjx_plant
 
     return mjx_plant(arm, cfg, phys, dtype)
 
@@ -258,16 +258,16 @@ def build(cfg, controller: str | None = None) -> Built:
         after = plant_params
     run = cfg["run"]
     steps = int(round(run["horizon"] / run["dt"]))
-    scn = RO.Scenario(plant, ctrl, run["dt"], steps, run["record_every"], cfg["faults"]["delay_steps"])
+    scn = rollout.Scenario(plant, ctrl, run["dt"], steps, run["record_every"], cfg["faults"]["delay_steps"])
     ref = make_reference(cfg, dtype)
-    q_d0 = np.asarray(R.derivatives(ref, jnp.asarray(0.0, dtype))[0])
+    q_d0 = np.asarray(references.derivatives(ref, jnp.asarray(0.0, dtype))[0])
     q0 = jnp.asarray(q_d0 + cfg["initial"]["e0"], dtype)
     qd0 = jnp.asarray(cfg["initial"]["qd0"], dtype)
     fc = cfg["faults"]
     f = lambda v: jnp.asarray(v, dtype)
-    faults = RO.Faults(f(fc["d_amp"]), f(fc["d_freq"]), f(fc["d_phase"]), f(fc["d_bias"]), f(fc["noise_q"]),
+    faults = rollout.Faults(f(fc["d_amp"]), f(fc["d_freq"]), f(fc["d_phase"]), f(fc["d_bias"]), f(fc["noise_q"]),
                        f(fc["noise_qd"]), f(fc["plant_tau_max"]), f(fc["payload_time"]))
-    params = RO.RolloutParams(gains, plant_params, after, ref, q0, qd0, make_ppf(cfg, dtype), faults,
+    params = rollout.RolloutParams(gains, plant_params, after, ref, q0, qd0, make_ppf(cfg, dtype), faults,
                               jax.random.PRNGKey(run["seed"]))
     # Tf_bound: NCLPTC's predefined-time bound T_f <= T_s + T_c + T_e on the identification
     # (and hence convergence) time. None where no such bound exists: the other controllers

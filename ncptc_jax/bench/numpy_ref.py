@@ -158,14 +158,14 @@ def gains_from_built(b):
     """The numpy dict of gains from a Built NCLPTC case (float64)."""
     import jax.numpy as jnp
 
-    from ncptc_jax import ppf as P
-    from ncptc_jax import references as R
+    from ncptc_jax.laws import ppf
+    from ncptc_jax.laws import references
 
     p = b.params
     g = p.gains
     f = lambda x: np.asarray(x, dtype=np.float64)
-    q_d0 = R.derivatives(p.ref, jnp.asarray(0.0, p.q0.dtype))[0]
-    d_lo, d_hi = P.bounds_from_initial_error(g.ppf, p.q0 - q_d0)
+    q_d0 = references.derivatives(p.ref, jnp.asarray(0.0, p.q0.dtype))[0]
+    d_lo, d_hi = ppf.bounds_from_initial_error(g.ppf, p.q0 - q_d0)
     lg = g.learn
     return dict(
         ppf={k: f(getattr(g.ppf, k)) for k in ("chi0", "chi_inf", "l", "T", "vartheta")},

@@ -7,7 +7,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .io import atomic_savefig  # noqa: E402
+from ncptc_jax.app.io import atomic_savefig  # noqa: E402
 
 
 def _save(fig, path):
@@ -68,7 +68,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
 def _param_errors_figure(t, th, theta, param_names, path, title=""):
     """Each parameter's relative error |theta_hat_i - theta_i| / s_i (metrics.param_scale)
     on a log scale, the 5 % line, and the worst one at the end highlighted."""
-    from .metrics import param_relative_errors, param_scale
+    from ncptc_jax.sim.metrics import param_relative_errors, param_scale
 
     m = len(theta)
     names = [param_names[i] if i < len(param_names) else f"theta{i + 1}" for i in range(m)]

@@ -7,18 +7,18 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from . import build as _build
-from . import metrics as _metrics
-from . import ppf as _ppf
-from . import references as R
-from . import rollout as RO
-from .io import atomic_savez
+from ncptc_jax.app import build as _build
+from ncptc_jax.sim import metrics as _metrics
+from ncptc_jax.laws import ppf as _ppf
+from ncptc_jax.laws import references
+from ncptc_jax.sim import rollout
+from ncptc_jax.app.io import atomic_savez
 
 
 def simulate(cfg, controller: str | None = None):
     """Build and run one rollout. Returns (Built, trajectory as numpy, wall seconds incl. compile)."""
     b = _build.build(cfg, controller)
-    f = RO.make_rollout(b.scenario, unroll=cfg["run"]["unroll"])
+    f = rollout.make_rollout(b.scenario, unroll=cfg["run"]["unroll"])
     t0 = time.perf_counter()
     traj = jax.block_until_ready(f(b.params))
     wall = time.perf_counter() - t0
@@ -27,7 +27,7 @@ def simulate(cfg, controller: str | None = None):
 
 def run_metrics(cfg, b, traj):
     p = b.params
-    e0 = np.asarray(p.q0) - np.asarray(R.derivatives(p.ref, np.asarray(0.0, p.q0.dtype))[0])
+    e0 = np.asarray(p.q0) - np.asarray(references.derivatives(p.ref, np.asarray(0.0, p.q0.dtype))[0])
     d_lo, d_hi = (np.asarray(x) for x in _ppf.bounds_from_initial_error(p.ppf, e0))
     scn = b.scenario
     # the payload change happens only if a control step t_k = k dt (k < steps, in the run's

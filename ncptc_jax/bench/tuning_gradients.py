@@ -3,7 +3,7 @@ around the paper's gains, per switch (sat as configured, softsat, tanh), with th
 (forward-mode) derivative against the trend slope (least squares over the scan) and the
 ripple (mean |residual| of a per-rollout quadratic fit, over the mean cost).
 
-    python -m benchmarks.tuning_gradients [--out FILE] [--horizon S] [--points N]
+    python -m ncptc_jax.bench.tuning_gradients [--out FILE] [--horizon S] [--points N]
 
 float64, the [tuning] batch of the config; prints one line per switch and writes JSON.
 """
@@ -21,34 +21,34 @@ import numpy as np
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="configs/case1_regulation.toml")
-    ap.add_argument("--out", default="benchmarks/results/tuning/gradient_ripple_case1.json")
+    ap.add_argument("--out", default="tuning/results/gradient_ripple_case1.json")
     ap.add_argument("--horizon", type=float, default=0.5)
     ap.add_argument("--points", type=int, default=26)
     ap.add_argument("--width", type=float, default=0.05, help="scan u0 +- width")
     a = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    from ncptc_jax import config as C
-    from ncptc_jax import rollout as RO
-    from ncptc_jax.io import atomic_write_json
-    from tuning import cli as TC
-    from tuning import tuner as T
+    from ncptc_jax.app import config
+    from ncptc_jax.sim import rollout
+    from ncptc_jax.app.io import atomic_write_json
+    from ncptc_jax.tune import loop
+    from ncptc_jax.tune import tuner
 
-    base = C.load(a.config)
+    base = config.load(a.config)
     base["run"]["dtype"] = "float64"
     base["tuning"]["horizon"] = a.horizon
     rows = []
     for sw in ("sat", "softsat", "tanh"):
         cfg = copy.deepcopy(base)
         cfg["nclptc"]["switch"] = sw
-        cfg, b, spec, train, _ = TC.setup(cfg)
-        u0 = {k: jnp.asarray(v, b.dtype) for k, v in T.init_u(b.params.gains, spec).items()}
-        roll = jax.jit(jax.vmap(lambda p: RO.rollout(b.scenario, p).metrics))
+        cfg, b, spec, train, _ = loop.setup(cfg)
+        u0 = {k: jnp.asarray(v, b.dtype) for k, v in tuner.init_u(b.params.gains, spec).items()}
+        roll = jax.jit(jax.vmap(lambda p: rollout.rollout(b.scenario, p).metrics))
 
         def per_rollout(uu):
-            p = train._replace(gains=jax.vmap(lambda g: T.apply(g, uu, spec))(train.gains))
-            return np.asarray(jax.vmap(lambda m: T.rollout_cost(m, spec))(roll(p)))
+            p = train._replace(gains=jax.vmap(lambda g: tuner.apply(g, uu, spec))(train.gains))
+            return np.asarray(jax.vmap(lambda m: tuner.rollout_cost(m, spec))(roll(p)))
 
-        _, _, grad = jax.jit(T.value_and_grad(T.make_cost(b.scenario, train, spec), "forward"))(u0)
+        _, _, grad = jax.jit(tuner.value_and_grad(tuner.make_cost(b.scenario, train, spec), "forward"))(u0)
         row = {"switch": sw, "cost": float(per_rollout(u0).mean())}
         for var in ("lam", "k"):
             ds = np.linspace(-a.width, a.width, a.points)

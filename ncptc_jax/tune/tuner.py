@@ -46,9 +46,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ncptc_jax import plants as P
-from ncptc_jax import rollout as RO
-from ncptc_jax.sliding import omega_bound
+from ncptc_jax.models import plants
+from ncptc_jax.sim import rollout
+from ncptc_jax.laws.sliding import omega_bound
 
 
 class TuneSpec(NamedTuple):
@@ -156,7 +156,7 @@ def as_number(x):
     return float(a) if a.ndim == 0 else a.tolist()
 
 
-def surrogate(scn: RO.Scenario, kind: str = "softsat") -> RO.Scenario:
+def surrogate(scn: rollout.Scenario, kind: str = "softsat") -> rollout.Scenario:
     """The scenario whose gradients the tuner follows: kind 'softsat' or 'tanh' replaces a
     controller's switch 'sat' by that smooth switch (same boundary layer delta; see the
     module docstring); 'none' (or a controller without a sat switch, as the baselines)
@@ -169,7 +169,7 @@ def surrogate(scn: RO.Scenario, kind: str = "softsat") -> RO.Scenario:
     return dataclasses.replace(scn, controller=dataclasses.replace(c, switch=kind))
 
 
-def rollout_cost(metrics: RO.Metrics, spec: TuneSpec):
+def rollout_cost(metrics: rollout.Metrics, spec: TuneSpec):
     """Scalar cost of one rollout from its streaming metrics."""
     barrier = jax.nn.softplus((spec.barrier_level - metrics.min_margin) / spec.barrier_level * 5.0)
     return (spec.w_ise * jnp.sum(metrics.ise) + spec.w_effort * jnp.sum(metrics.effort)
@@ -178,7 +178,7 @@ def rollout_cost(metrics: RO.Metrics, spec: TuneSpec):
 
 def make_cost(scn, batch_params, spec: TuneSpec, name: str = "nclptc"):
     """cost(u) = mean over the batch (vmapped rollouts) of rollout_cost."""
-    roll = jax.vmap(lambda p: RO.rollout(scn, p).metrics)
+    roll = jax.vmap(lambda p: rollout.rollout(scn, p).metrics)
 
     def cost(u):
         p = batch_params._replace(gains=jax.vmap(lambda g: apply(g, u, spec, name))(batch_params.gains))
@@ -220,6 +220,6 @@ def make_batch(params, n: int, key, e0_spread: float, payload_spread: float, q_d
     pay = jax.random.uniform(k2, (n, 1), minval=1.0 - payload_spread, maxval=1.0 + payload_spread,
                              dtype=params.q0.dtype)
     b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), params)
-    scale = jax.vmap(P.scale_payload, in_axes=(None, 0))  # theta (closed form) or mjx.Model masses
+    scale = jax.vmap(plants.scale_payload, in_axes=(None, 0))  # theta (closed form) or mjx.Model masses
     return b._replace(q0=q_d0[None] + sc * e0[None], plant_params=scale(params.plant_params, pay[:, 0]),
                       plant_params_after=scale(params.plant_params_after, pay[:, 0]))

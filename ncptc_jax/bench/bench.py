@@ -17,16 +17,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ncptc_jax import build as B
-from ncptc_jax import config as C
-from ncptc_jax import rollout as RO
-from ncptc_jax.io import atomic_write_json
+from ncptc_jax.app import build
+from ncptc_jax.app import config
+from ncptc_jax.sim import rollout
+from ncptc_jax.app.io import atomic_write_json
+from ncptc_jax.app.shipped import shipped_config
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cfg(name, steps, dt=0.001, **over):
-    cfg = C.load(ROOT / "configs" / f"{name}.toml")
+    cfg = config.load(shipped_config(name))
     cfg = copy.deepcopy(cfg)
     cfg["run"]["horizon"] = steps * dt
     cfg["run"]["record_every"] = steps  # metrics only: one sample kept
@@ -72,15 +72,15 @@ def loop_case(name, plant, batches, steps, shard=False, unroll=1, sink=None, **o
     """Rows of the loop benchmark; `sink(rows)` is called after each batch size, so a part
     cut off by a time limit keeps what it measured."""
     cfg = _cfg(name, steps, **{"plant.kind": plant, **over})
-    b = B.build(cfg)
-    f = RO.make_rollout(b.scenario, batched=True, unroll=unroll)
+    b = build.build(cfg)
+    f = rollout.make_rollout(b.scenario, batched=True, unroll=unroll)
     rows = []
     for bs in batches:
-        p = RO.batch_params(b.params, bs)
+        p = rollout.batch_params(b.params, bs)
         e0 = p.q0 - b.params.q0
         p = p._replace(q0=b.params.q0[None] * jnp.linspace(0.999, 1.001, bs, dtype=b.dtype)[:, None] + e0)
         if shard and len(jax.local_devices()) > 1 and bs % len(jax.local_devices()) == 0:
-            p = RO.shard_batch(p)
+            p = rollout.shard_batch(p)
         first, best = _time(f, p)
         rows.append({"batch": bs, "steps": steps, "compile_plus_first_s": first, "run_s": best,
                      "env_steps_per_s": bs * steps / best, "memory_per_env_bytes": _memory_per_env(f, p, bs)})
@@ -94,11 +94,11 @@ def loop_case(name, plant, batches, steps, shard=False, unroll=1, sink=None, **o
 def bare_mjx(name, batches, steps):
     from mujoco import mjx
 
-    from ncptc_jax.mjcf import mj_model_for
+    from ncptc_jax.models.mjcf import mj_model_for
 
     cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
-    b = B.build(cfg)
-    arm_phys = B.make_arm(cfg)
+    b = build.build(cfg)
+    arm_phys = build.make_arm(cfg)
     m = mj_model_for(cfg, arm_phys[2], arm_phys[0])
     mx = mjx.put_model(m, impl="jax")
     d0 = mjx.make_data(mx)
@@ -122,10 +122,10 @@ def bare_mjx(name, batches, steps):
 def c_mj_step(name, steps):
     import mujoco
 
-    from ncptc_jax.mjcf import mj_model_for
+    from ncptc_jax.models.mjcf import mj_model_for
 
     cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
-    arm, _, phys = B.make_arm(cfg)
+    arm, _, phys = build.make_arm(cfg)
     m = mj_model_for(cfg, phys, arm)
     d = mujoco.MjData(m)
     t0 = time.perf_counter()
@@ -135,20 +135,20 @@ def c_mj_step(name, steps):
 
 
 def numpy_reference(steps):
-    from . import numpy_ref as NR
+    from ncptc_jax.bench import numpy_ref
 
     cfg = _cfg("case1_regulation", steps, **{"run.dtype": "float64"})
-    b = B.build(cfg)
-    g, ref = NR.gains_from_built(b)
+    b = build.build(cfg)
+    g, ref = numpy_ref.gains_from_built(b)
     t0 = time.perf_counter()
-    NR.run(g, b.theta, np.asarray(b.params.q0), np.asarray(b.params.qd0), ref, 0.001, steps)
+    numpy_ref.run(g, b.theta, np.asarray(b.params.q0), np.asarray(b.params.qd0), ref, 0.001, steps)
     return steps / (time.perf_counter() - t0)
 
 
 def step_latency(reps=2000):
     """Single-environment latency of one control step (controller only, jitted, host call)."""
     cfg = _cfg("case1_regulation", 10)
-    b = B.build(cfg)
+    b = build.build(cfg)
     ctrl, g, p = b.scenario.controller, b.params.gains, b.params
     st = ctrl.init(g, 0.0, p.q0, p.qd0, p.ref)
     f = jax.jit(lambda st, t, q, qd: ctrl.step(g, st, t, q, qd, p.ref)[:2])
@@ -196,8 +196,8 @@ def nlink_part(quick):
     p99); the compile time of a rollout. `main` makes CPU dispatch synchronous for it."""
     import mujoco
 
-    from ncptc_jax import realtime as RT
-    from ncptc_jax.arm import MODELS, load_arm
+    from ncptc_jax.app import realtime
+    from ncptc_jax.models.arm import MODELS, load_arm
 
     reps = 300 if quick else 2000
     try:
@@ -247,9 +247,9 @@ def nlink_part(quick):
             row["ratio_recursive_in_scan_to_pinocchio"] = row["regressor_recursive_in_scan_us"] / row["pinocchio_regressor_call_us"]
             row["ratio_recursive_call_to_pinocchio"] = row["regressor_recursive_call_us"] / row["pinocchio_regressor_call_us"]
         # one full control step (the real-time wrapper, MuJoCo C as the robot, unpaced)
-        cfg = C.load(ROOT / "configs" / f"{cfg_name}.toml")
-        rt = RT.RealTimeController(cfg).configure()
-        RT.run_loop(rt, 0.5 if quick else 3.0, paced=False)
+        cfg = config.load(shipped_config(cfg_name))
+        rt = realtime.RealTimeController(cfg).configure()
+        realtime.run_loop(rt, 0.5 if quick else 3.0, paced=False)
         st = rt.stats()
         row.update({"control_step_config": cfg_name, "control_step_refresh": cfg["learning"]["refresh"],
                     "control_step_p50_us": st["p50_us"], "control_step_p99_us": st["p99_us"],
@@ -257,9 +257,9 @@ def nlink_part(quick):
                     "control_step_compile_s": rt.compile_s})
         # compile time of a (short) rollout of the config, MJX plant for the n-link arms
         cfg = _cfg(cfg_name, 20)
-        b = B.build(cfg)
+        b = build.build(cfg)
         t0 = time.perf_counter()
-        RO.make_rollout(b.scenario).lower(b.params).compile()
+        rollout.make_rollout(b.scenario).lower(b.params).compile()
         row["rollout_compile_s"] = time.perf_counter() - t0
         rows.append(row)
         print("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()),
@@ -283,9 +283,9 @@ def ablation(batch, steps, unrolls=(1, 4)):
     for label, over in ABLATION.items():
         for u in (unrolls if label == "full (lapack eigh)" else (1,)):
             cfg = _cfg("case1_regulation", steps, **{"plant.kind": "closed_form", **over})
-            b = B.build(cfg)
-            f = RO.make_rollout(b.scenario, batched=True, unroll=u)
-            p = RO.batch_params(b.params, batch)
+            b = build.build(cfg)
+            f = rollout.make_rollout(b.scenario, batched=True, unroll=u)
+            p = rollout.batch_params(b.params, batch)
             t0 = time.perf_counter()
             compiled = f.lower(p).compile()  # compiled once: timed and inspected
             compile_s = time.perf_counter() - t0
