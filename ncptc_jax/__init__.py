@@ -1,27 +1,48 @@
 """ncptc-jax: robust composite adaptive predefined-time control (NCLPTC) of n-link arms
 with prescribed performance, its baselines, and MJX plants, in JAX.
 
-The thin public API (everything else lives in its module: ppf, sliding, control,
-learning, linalg, arm, plants, rollout, build, baselines; the tuner is `tuning`; no name
-here shadows a submodule):
+The thin public API; everything else is imported by its full module name from the layer
+that holds it (README, Layout): `ncptc_jax.laws` (the equations), `ncptc_jax.models`
+(arms and plants), `ncptc_jax.controllers` (the controllers and their registry),
+`ncptc_jax.sim` (rollouts, metrics), `ncptc_jax.app` (configs, build, compare, figures,
+real time), `ncptc_jax.tune`, `ncptc_jax.bench`.
 
-    cfg = ncptc_jax.load_config("configs/case1_regulation.toml")
+    cfg = ncptc_jax.load_config("case1_regulation", {"run.horizon": 2.0})  # shipped name or path
     built, traj, wall = ncptc_jax.simulate(cfg, "nclptc")
-    arm = ncptc_jax.arm_from_mjcf("panda")           # regressor, theta, base parameters
+    metrics = ncptc_jax.run_metrics(cfg, built, traj)
+    table = ncptc_jax.compare(cfg)                      # every controller of controller.compare
+    arm = ncptc_jax.arm_from_mjcf("panda")              # full and base regressors and parameters
 """
-from ncptc_jax.app.api import run_metrics, simulate
-from ncptc_jax.models.arm import ArmModel, arm_from_mjcf
-from ncptc_jax.controllers.baselines import FTSMC, FTSMPPC, GCLFTC, SlotineLi
+from ncptc_jax.app.api import compare, run_metrics, simulate
+from ncptc_jax.app.build import build
+from ncptc_jax.app.compare import markdown_table
 from ncptc_jax.app.config import ConfigError
 from ncptc_jax.app.config import load as load_config
+from ncptc_jax.app.shipped import shipped_config, shipped_names
+from ncptc_jax.controllers.baselines import FTSMC, FTSMPPC, GCLFTC, SlotineLi
 from ncptc_jax.controllers.nclptc import NCLPTC, NCLPTCGains
-from ncptc_jax.sim.rollout import RolloutParams, Scenario, batch_params, make_rollout, shard_batch
+from ncptc_jax.controllers.registry import names as controller_names
+from ncptc_jax.controllers.registry import register as register_controller
+from ncptc_jax.laws.sliding import omega_bound
+from ncptc_jax.models.arm import ArmModel, arm_from_mjcf
 from ncptc_jax.models.two_link import TwoLinkArm
+from ncptc_jax.sim.rollout import RolloutParams, Scenario, batch_params, make_rollout, shard_batch
 
 __version__ = "0.1.0"
 
 __all__ = [
     "ArmModel", "ConfigError", "FTSMC", "FTSMPPC", "GCLFTC", "NCLPTC", "NCLPTCGains", "RolloutParams",
-    "Scenario", "SlotineLi", "TwoLinkArm", "arm_from_mjcf", "batch_params", "load_config",
-    "make_rollout", "run_metrics", "shard_batch", "simulate",
+    "Scenario", "SlotineLi", "TwoLinkArm", "arm_from_mjcf", "batch_params", "build", "compare",
+    "controller_names", "load_config", "make_rollout", "markdown_table", "omega_bound", "register_controller",
+    "run_metrics", "shard_batch", "shipped_config", "shipped_names", "simulate", "tune",
 ]
+
+
+def tune(cfg, out, resume: bool = False, iters: int | None = None, progress: bool = True) -> dict:
+    """`ncptc tune` as a function: tune controller.name's gains on the config's [tuning]
+    batch, checkpointing into the folder `out`; returns tuning.json's content."""
+    from pathlib import Path
+
+    from ncptc_jax.tune.loop import run_tuning
+
+    return run_tuning(cfg, Path(out), resume=resume, iters=iters, progress=progress)

@@ -64,22 +64,22 @@ def test_public_arm_from_mjcf_against_mj_inverse(source):
     import ncptc_jax
 
     arm = ncptc_jax.arm_from_mjcf(source)
-    assert arm.theta.shape == (arm.m,) and arm.theta_base.shape == (arm.r,) and arm.r < arm.m
-    assert len(arm.param_names) == arm.m and arm.m == 10 * arm.n + 2 * arm.n
+    assert arm.theta_full.shape == (arm.m_full,) and arm.theta_base.shape == (arm.r,) and arm.r < arm.m_full
+    assert len(arm.full_names) == arm.m_full and arm.m_full == 10 * arm.n + 2 * arm.n
     m = mujoco.MjModel.from_xml_string(arm.controller_arm.xml)
     d = mujoco.MjData(m)
     # the model's own numbers: masses and damping read back, not recomputed
-    np.testing.assert_allclose(arm.theta[[10 * b for b in range(arm.n)]], m.body_mass[1:])
-    np.testing.assert_allclose(arm.theta[-arm.n:], m.dof_damping)
+    np.testing.assert_allclose(arm.theta_full[[10 * b for b in range(arm.n)]], m.body_mass[1:])
+    np.testing.assert_allclose(arm.theta_full[-arm.n:], m.dof_damping)
     rng = np.random.default_rng(5)
-    Y, Yb = jax.jit(arm.regressor), jax.jit(arm.base_regressor)
+    Y, Yb = jax.jit(arm.full_regressor), jax.jit(arm.base_regressor)
     for _ in range(6):
         q, qd, acc = (rng.uniform(-2, 2, arm.n) for _ in range(3))
         d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
         mujoco.mj_inverse(m, d)
         args = tuple(jnp.asarray(x) for x in (q, qd, qd, acc))
-        assert Y(*args).shape == (arm.n, arm.m) and Yb(*args).shape == (arm.n, arm.r)
-        np.testing.assert_allclose(Y(*args) @ arm.theta, d.qfrc_inverse, atol=TOL)
+        assert Y(*args).shape == (arm.n, arm.m_full) and Yb(*args).shape == (arm.n, arm.r)
+        np.testing.assert_allclose(Y(*args) @ arm.theta_full, d.qfrc_inverse, atol=TOL)
         np.testing.assert_allclose(Yb(*args) @ arm.theta_base, d.qfrc_inverse, atol=TOL)
         M = np.zeros((arm.n, arm.n))
         mujoco.mj_fullM(m, d, M)

@@ -75,7 +75,15 @@ def test_all_controllers_stable_identical_plant_and_reference(case):
         b, tr, _ = simulate(cfg, name)
         assert np.all(np.isfinite(tr.record.q)) and np.all(np.isfinite(tr.record.tau)), name
         assert int(tr.metrics.nonfinite) == 0, name
-        assert np.max(np.abs(tr.record.q - tr.record.q_d)) < 3.0, name
+        e = np.abs(tr.record.q - tr.record.q_d)
+        # every controller regulates joint 1 (its error shrinks by 10x within 1.5 s); the
+        # model-based baselines' joint 2 sags under the nominal model's gravity error on
+        # Case 1 (docs/baselines.md) but stays within 0.5 rad; the learning controllers
+        # that keep the bounds on these cases do so here and end within 5 mrad
+        assert e[-1, 0] < 0.1 * e[0, 0], name
+        assert e.max() < 0.5, name
+        if name in ("nclptc", "gclftc", "composite_learning"):
+            assert int(tr.metrics.violations) == 0 and e[-1].max() < 5e-3, name
         refs.append((np.asarray(tr.record.q_d), np.asarray(b.params.plant_params), np.asarray(tr.record.q[0])))
     for r in refs[1:]:
         for a, c in zip(refs[0], r):

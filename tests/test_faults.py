@@ -28,11 +28,26 @@ def test_matrix_is_complete():
             assert f"{case}_{f}" in names
 
 
+_NOMINAL = {}
+
+
+def _nominal(path):
+    """The same case without its fault (the fault config's base), same short horizon."""
+    case = path.stem.split("_")[0]
+    if case not in _NOMINAL:
+        base = {"case1": "case1_regulation", "case2": "case2_tracking"}[case]
+        _NOMINAL[case] = simulate(_short(path.parents[1] / f"{base}.toml"))[1]
+    return _NOMINAL[case]
+
+
 @pytest.mark.parametrize("path", FAULTS, ids=lambda p: p.stem)
 def test_fault_run_is_finite_and_reports_violations(path):
     c = _short(path)
     b, tr, _ = simulate(c)
     m = run_metrics(c, b, tr)
+    # the fault took effect: the trajectory differs from the fault-free run of the same case
+    nom = _nominal(path)
+    assert np.max(np.abs(tr.record.q - nom.record.q)) > 1e-7, "the fault changed nothing"
     assert m["nonfinite_steps"] == 0
     assert np.all(np.isfinite(tr.record.q)) and np.all(np.isfinite(tr.record.tau))
     assert np.all(np.isfinite(tr.record.theta_hat))

@@ -13,8 +13,11 @@ from helpers import short_config
 def _lg(m=7, Gamma=None, eps_gain=1.0):
     f = jnp.asarray
     G = jnp.ones(m) * 0.5 if Gamma is None else Gamma
-    return learning.LearningGains(G, f(20.0), f(0.3), f(0.06), jnp.ones(m), -10 * jnp.ones(m), 10 * jnp.ones(m),
-                           f(0.8), f(0.5), f(1e-12), f(eps_gain))
+    return learning.LearningGains(Gamma=G, a=f(20.0), T_e=f(0.3), sigma=f(0.06), theta_scale=jnp.ones(m),
+                                  lower=-10 * jnp.ones(m), upper=10 * jnp.ones(m), v_floor=f(1e-12), eps_gain=f(eps_gain))
+
+
+PT = dict(Tc=0.8, eta=0.5)  # NCLPTC's predefined-time constants of the eps term
 
 
 def test_implicit_step_equals_direct_solve():
@@ -29,8 +32,8 @@ def test_implicit_step_equals_direct_solve():
     G = jnp.asarray(rng.uniform(0.1, 2.0, m))
     g = _lg(m, G, eps_gain=3.0)
     dt = 1e-3
-    new, eps = learning.composite_update(g, th, Theta, N, Y, sigma, dt, "implicit")
-    kap = g.eps_gain * learning.epsilon_gain(g, N - Theta @ th)
+    new, eps = learning.composite_update(g, th, Theta, N, Y, sigma, dt, "implicit", **PT)
+    kap = g.eps_gain * learning.epsilon_gain(g, N - Theta @ th, **PT)
     Amat = G[:, None] * (Theta.T * G[None, :]) @ Theta
     b = th + dt * G * (kap * Theta.T @ (G * N) - Y.T @ sigma)
     direct = np.linalg.solve(np.eye(m) + dt * kap * np.asarray(Amat), np.asarray(b))
@@ -44,8 +47,8 @@ def test_explicit_step_is_the_printed_law():
     Theta, N = jnp.asarray(A @ A.T), jnp.asarray(rng.normal(size=m))
     Y, sigma, th = jnp.asarray(rng.normal(size=(2, m))), jnp.asarray(rng.normal(size=2)), jnp.zeros(m)
     g = _lg(m)
-    new, eps = learning.composite_update(g, th, Theta, N, Y, sigma, 1e-3, "explicit")
-    kap = learning.epsilon_gain(g, eps)
+    new, eps = learning.composite_update(g, th, Theta, N, Y, sigma, 1e-3, "explicit", **PT)
+    kap = learning.epsilon_gain(g, eps, **PT)
     expect = th + 1e-3 * g.Gamma * (kap * Theta.T @ (g.Gamma * eps) - Y.T @ sigma)
     np.testing.assert_allclose(new, expect, rtol=1e-12)
 
@@ -57,7 +60,7 @@ def test_large_gain_is_a_least_squares_reset():
     Theta = jnp.asarray(A @ A.T + np.eye(m))
     theta_true = jnp.asarray(rng.uniform(-1, 1, m))
     g = _lg(m, eps_gain=1e12)
-    new, _ = learning.composite_update(g, jnp.zeros(m), Theta, Theta @ theta_true, jnp.zeros((2, m)), jnp.zeros(2), 1e-3)
+    new, _ = learning.composite_update(g, jnp.zeros(m), Theta, Theta @ theta_true, jnp.zeros((2, m)), jnp.zeros(2), 1e-3, **PT)
     np.testing.assert_allclose(new, theta_true, rtol=1e-6, atol=1e-8)
 
 
@@ -111,7 +114,7 @@ def test_excitation_ring_matches_full_window():
 
 def test_lambda_min_is_taken_once_per_block_and_exact_there():
     """The monitor runs at the step completing a block (lax.cond on the unbatched counter):
-    constant inside a block, lambda_min(D Theta D) of the window at block ends; for
+    constant inside a block, lambda_min(D Theta D) / (tr(D Theta D) / m) of the window at block ends; for
     freeze='fixed' Theta_bar follows Theta every step until T_e regardless; under vmap the
     same values come out per environment."""
     m, K, B = 3, 4, 5
@@ -129,8 +132,10 @@ def test_lambda_min_is_taken_once_per_block_and_exact_there():
         ex = step(ex, Ws[0, k], t)
         exs = vstep(exs, Ws[:, k], t)
         Theta = np.asarray(learning.window(ex)[0])
-        if (k + 1) % B == 0:
-            assert float(ex.lam_win) == pytest.approx(np.linalg.eigvalsh(D @ Theta @ D)[0], rel=1e-9, abs=1e-12)
+        if (k + 1) % B == 0:  # the default normalisation: lambda_min over the mean eigenvalue
+            DTD = D @ Theta @ D
+            expect = np.linalg.eigvalsh(DTD)[0] / (np.trace(DTD) / m)
+            assert float(ex.lam_win) == pytest.approx(expect, rel=1e-9, abs=1e-12)
         else:
             assert float(ex.lam_win) == prev
         prev = float(ex.lam_win)
@@ -176,31 +181,13 @@ def test_update_gradients_finite_at_eps_zero_and_box_boundary():
     g = _lg(m, eps_gain=1e3)._replace(lower=jnp.zeros(m))
     Y, sigma = jnp.asarray(rng.normal(size=(2, m))), jnp.zeros(2)
     for th0 in [theta, jnp.zeros(m)]:  # eps = 0 exactly; theta_hat on the box boundary
-        f = lambda th, G: jnp.sum(learning.composite_update(g._replace(Gamma=G), th, Theta, Theta @ theta, Y, sigma, 1e-3)[0])
+        f = lambda th, G: jnp.sum(learning.composite_update(g._replace(Gamma=G), th, Theta, Theta @ theta, Y, sigma, 1e-3, **PT)[0])
         gr = jax.grad(f, argnums=(0, 1))(th0, g.Gamma)
         assert all(np.all(np.isfinite(x)) for x in gr)
-    gr = jax.grad(lambda e: learning.epsilon_gain(g, e))(jnp.zeros(m))
+    gr = jax.grad(lambda e: learning.epsilon_gain(g, e, **PT))(jnp.zeros(m))
     assert np.all(np.isfinite(gr))
 
 
-def test_atomic_write_leaves_no_partial_file(tmp_path):
-    from ncptc_jax.app.io import atomic_write_json
-
-    target = tmp_path / "metrics.json"
-
-    class Boom:
-        pass
-
-    try:
-        atomic_write_json(target, {"x": Boom()})
-    except TypeError:
-        pass
-    assert not target.exists() and not list(tmp_path.iterdir())
-    atomic_write_json(target, {"x": 1})
-    assert target.read_text().strip().startswith("{")
-
-
-# ----------------------------------------------------------------------------- refresh = "block"
 def test_block_refresh_takes_full_windows_at_block_ends_only():
     """refresh='block': Theta_bar, N_bar change only at block ends, where they equal the
     exact sum over the K completed blocks (the window of t_d), until T_e; (U, s) is the
@@ -244,8 +231,8 @@ def test_cached_step_equals_eigensolve_step_values_and_jvp():
     def both(th, Theta, G):
         gg = g._replace(Gamma=G)
         s, U = jnp.linalg.eigh(learning.scaled_data_matrix(G, Theta))
-        a = learning.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit")[0]
-        b = learning.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit", cache=jax.lax.stop_gradient((U, s)))[0]
+        a = learning.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit", **PT)[0]
+        b = learning.composite_update(gg, th, Theta, N, Y, sigma, 1e-3, "implicit", cache=jax.lax.stop_gradient((U, s)), **PT)[0]
         return a, b
 
     a, b = both(th, Theta, g.Gamma)
@@ -274,3 +261,20 @@ def test_rollout_clock_is_the_step_counter():
     t = np.asarray(traj.record.t)
     assert t.dtype == np.float32
     np.testing.assert_allclose(t, np.arange(7) * 1.0, atol=2e-6)
+
+
+def test_ie_normalisations():
+    """'trace': lambda_min(D Theta D) over its mean eigenvalue, in [0, 1] and invariant to
+    the scale of Theta (window length, torque units); 'scale': lambda_min(D Theta D)."""
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(5, 5))
+    Theta = jnp.asarray(A @ A.T)
+    d = jnp.asarray(rng.uniform(0.1, 3.0, 5))
+    DTD = np.diag(d) @ np.asarray(Theta) @ np.diag(d)
+    ev = np.linalg.eigvalsh(DTD)
+    tr = learning.lambda_min_normalised(Theta, d, "lapack", "trace")
+    assert float(tr) == pytest.approx(ev[0] / ev.mean(), rel=1e-9) and 0 <= float(tr) <= 1
+    assert float(learning.lambda_min_normalised(1e4 * Theta, d, "lapack", "trace")) == pytest.approx(float(tr), rel=1e-9)
+    assert float(learning.lambda_min_normalised(Theta, d, "lapack", "scale")) == pytest.approx(ev[0], rel=1e-9)
+    assert float(learning.lambda_min_normalised(jnp.eye(5), jnp.ones(5), "lapack", "trace")) == pytest.approx(1.0)
+    assert float(learning.lambda_min_normalised(jnp.zeros((5, 5)), d, "lapack", "trace")) == 0.0

@@ -126,3 +126,61 @@ def test_metrics_do_not_depend_on_recording():
     m1, m2 = run_metrics(c1, b1, t1), run_metrics(c2, b2, t2)
     np.testing.assert_allclose(m2["rmse"], m1["rmse"], rtol=1e-6)
     np.testing.assert_allclose(m2["tau_tv"], m1["tau_tv"], rtol=1e-6)
+
+
+class _CompileCounter:
+    """Counts XLA backend compilations (jax.monitoring's compile event) while active."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.n = 0
+        self.active = False
+        jax.monitoring.register_event_duration_secs_listener(self._on)
+
+    def _on(self, name, duration, **kw):
+        if self.active and name == self.EVENT:
+            self.n += 1
+
+
+def test_equal_builds_share_one_compiled_executable():
+    """Two builds of the same config (and of configs that differ only in traced numbers)
+    give equal, equally hashed scenarios and run on one compiled executable."""
+    counter = _CompileCounter()
+    cfg = short_config(horizon=0.03)
+    b1 = build.build(cfg)
+    b2 = build.build(short_config(horizon=0.03, **{"nclptc.Tc": 0.6, "learning.Gamma": 0.3}))
+    assert b1.scenario == b2.scenario and hash(b1.scenario) == hash(b2.scenario)
+    assert b1.scenario is not b2.scenario
+    assert rollout.make_rollout(b1.scenario) is rollout.make_rollout(b2.scenario)
+    jax.block_until_ready(rollout.make_rollout(b1.scenario)(b1.params))  # compiled here (or cached)
+    counter.active = True
+    out = rollout.make_rollout(b2.scenario)(b2.params)
+    jax.block_until_ready(out)
+    counter.active = False
+    assert counter.n == 0
+    # a different structure is a different scenario (and would compile)
+    b3 = build.build(short_config(horizon=0.03, **{"nclptc.switch": "tanh"}))
+    assert b3.scenario != b1.scenario
+    counter.active = True  # the counter sees a compilation when there is one
+    jax.block_until_ready(rollout.make_rollout(b3.scenario)(b3.params))
+    counter.active = False
+    assert counter.n >= 1
+
+
+def test_mjcf_arm_and_mjx_plant_compare_by_content():
+    from ncptc_jax.models import arm as arm_module
+    from ncptc_jax.models import mjcf
+
+    a = arm_module.load_arm("two_link")
+    a2 = arm_module.load_arm.__wrapped__("two_link")  # a fresh load, not the cached object
+    assert a is not a2 and a == a2 and hash(a) == hash(a2)
+    cfg = short_config(horizon=0.03, **{"plant.kind": "mjx"})
+    _, theta, phys = build.make_arm(cfg)
+    arm2 = build.make_arm(cfg)[0]
+    p1, _ = mjcf.mjx_plant(arm2, cfg, phys, jnp.float32)
+    p2, _ = mjcf.mjx_plant(arm2, cfg, phys, jnp.float32)
+    assert p1 == p2 and hash(p1) == hash(p2) and p1.model is not p2.model
+    cfg5 = short_config(horizon=0.03, **{"plant.kind": "mjx", "run.dt": 0.002})
+    p3, _ = mjcf.mjx_plant(arm2, cfg5, phys, jnp.float32)
+    assert p3 != p1  # another timestep: another model

@@ -45,14 +45,28 @@ def test_phi_finite_value_and_gradient_at_zero():
 
 @settings(max_examples=100, deadline=None)
 @given(st.floats(-20, 20), st.floats(2.8, 12.0), st.floats(0.1, 1.7))
-def test_property_phi_odd_monotone_finite(z, lam, mu):
+def test_property_phi_odd_sign_preserving_finite(z, lam, mu):
+    """phi is odd, has the sign of zeta (zeta phi(zeta) >= 0: what the reaching law needs)
+    and finite values and slopes. It is *not* monotone everywhere: |zeta|^p(zeta) with the
+    exponent p = lam zeta^2 / (1 + mu zeta^2) growing in |zeta| decreases somewhere in
+    |zeta| < 1 (e.g. slope -0.34 at zeta = 0.5, lam = 3, mu = 1); it is increasing for
+    |zeta| >= 1, where both the base and the exponent grow."""
     g = gains(lam=max(lam, 1.01 * (1 + mu)), mu=mu)
     zz = jnp.array([z, -z])
     v = sliding.phi(g, zz)
     assert np.all(np.isfinite(v))
     np.testing.assert_allclose(v[0], -v[1], atol=1e-12)
+    assert np.all(np.asarray(zz) * np.asarray(v) >= 0)
     gr = jax.jacfwd(lambda x: sliding.phi(g, x))(zz)
     assert np.all(np.isfinite(gr))
+    if abs(z) >= 1.0:
+        assert np.all(np.diag(np.asarray(gr)) >= 0)
+
+
+def test_phi_is_not_monotone_inside_the_unit_interval():
+    g = gains(lam=3.0, mu=1.0)
+    slope = jax.grad(lambda x: sliding.phi(g, x)[0])(jnp.array([0.5, 0.5]))
+    assert float(slope[0]) < 0
 
 
 def _setup():

@@ -168,7 +168,7 @@ def test_baseline_multipliers_positive_for_any_u_and_identity_at_zero(name):
         np.testing.assert_array_equal(a, c)
     for scale in (-40.0, 40.0):
         g = tuner.apply(g0, {k: jnp.asarray(scale) for k in u0}, spec, name)
-        for k in tuner.BASELINE_GAINS[name]:
+        for k in tuner.tunable(name):
             leaf = g.learn.Gamma if k == "Gamma" else getattr(g, k)
             assert np.all(np.asarray(leaf) > 0) and np.all(np.isfinite(np.asarray(leaf)))
     assert tuner.margins(u0, spec, name) == (None, None)

@@ -10,6 +10,7 @@ import pytest
 from ncptc_jax.app import build
 from ncptc_jax import cli
 from ncptc_jax.app.config import SCHEMA, ConfigError, config_warnings, load, validate
+from ncptc_jax.controllers import registry
 from ncptc_jax.app.io import atomic_write_json
 
 from helpers import ROOT, raw_config, short_config
@@ -46,7 +47,7 @@ def test_make_controller_rejects_an_unknown_name():
     with pytest.raises(ConfigError, match="unknown controller 'bogus'") as ei:
         build.make_controller("bogus", cfg, arm, theta, np.float32)
     assert ei.value.field == "controller"
-    assert tuple(build.CONTROLLERS) == tuple(ALLOWED)
+    assert tuple(registry.names()) == tuple(ALLOWED)
 
 
 # ----------------------------------------------------------------------------- numbers

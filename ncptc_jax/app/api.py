@@ -25,6 +25,17 @@ def simulate(cfg, controller: str | None = None):
     return b, jax.tree_util.tree_map(np.asarray, traj), wall
 
 
+def compare(cfg, controllers=None) -> dict:
+    """{controller: metrics} of one rollout of each controller (default controller.compare),
+    as `ncptc compare` computes them (without writing files)."""
+    names = list(controllers or cfg["controller"]["compare"])
+    out = {}
+    for name in names:
+        b, traj, _ = simulate(cfg, name)
+        out[name] = run_metrics(cfg, b, traj)
+    return out
+
+
 def run_metrics(cfg, b, traj):
     p = b.params
     e0 = np.asarray(p.q0) - np.asarray(references.derivatives(p.ref, np.asarray(0.0, p.q0.dtype))[0])
@@ -37,7 +48,7 @@ def run_metrics(cfg, b, traj):
     pt = b.payload_time if b.theta_after is not None and last >= np.asarray(b.payload_time, dt_) else float("inf")
     met = _metrics.compute(traj, b.theta, scn.steps * scn.dt, b.Tf_bound, d_lo, d_hi, np.asarray(p.ppf.chi_inf),
                            learns=scn.controller.learns, param_names=b.param_names,
-                           theta_after=b.theta_after, payload_time=pt)
+                           theta_after=b.theta_after, payload_time=pt, dt=scn.dt)
     met["nominal_model_source"] = _build.nominal_model_source(cfg)[0]
     return met
 

@@ -10,18 +10,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ncptc_jax.controllers import baselines
-from ncptc_jax.laws import learning
-from ncptc_jax.controllers import nclptc
+from ncptc_jax.controllers import registry
 from ncptc_jax.models import plants
 from ncptc_jax.laws import references
 from ncptc_jax.sim import rollout
 from ncptc_jax.models import two_link
-from ncptc_jax.app.config import SCHEMA, ConfigError, check_controller
+from ncptc_jax.app.config import ConfigError
 from ncptc_jax.laws.ppf import PPFParams
-from ncptc_jax.laws.sliding import NFPTSMGains, omega_bound
 
-CONTROLLERS = SCHEMA["controller"]["name"][2]  # the config's list: one source of truth
 
 
 class Built(NamedTuple):
@@ -128,23 +124,8 @@ def make_reference(cfg, dtype):
 
 def make_ppf(cfg, dtype):
     p = cfg["ppf"]
-    return PPFParams(*(jnp.asarray(p[k], dtype) for k in ("chi0", "chi_inf", "l", "T", "vartheta")))
-
-
-def learning_gains(cfg, scale, dtype, m):
-    lc = cfg["learning"]
-    f = lambda v: jnp.asarray(v, dtype)
-    if lc["Gamma_scaling"] == "nominal_squared":
-        Gamma = lc["Gamma"] * scale**2
-    else:
-        Gamma = lc["Gamma"] * np.ones(m)
-    upper = lc["box"] * np.maximum(scale, 1e-6)
-    lower = np.zeros(m) if lc["lower"] == "zero" else -upper
-    nc = cfg["nclptc"]
-    Tc = nc["Tc"] if nc["Tc"] is not None else 0.8
-    eta = nc["eta"] if nc["eta"] is not None else 0.5
-    return learning.LearningGains(f(Gamma), f(lc["a"]), f(lc["T_e"]), f(lc["sigma"]), f(scale), f(lower), f(upper),
-                           f(Tc), f(eta), f(lc["v_floor"]), f(lc["eps_gain"]))
+    return PPFParams(**{k: jnp.asarray(p[k], dtype) for k in ("chi0", "chi_inf", "l", "T", "vartheta")},
+                     t0=jnp.zeros_like(jnp.asarray(p["chi0"], dtype)))
 
 
 def theta_hat0(cfg, theta_true, m):
@@ -173,67 +154,20 @@ def nominal_scale(cfg, theta_true, m):
     return np.where(np.abs(scale) > 0, np.abs(scale), 1e-3)
 
 
-def damping_floor(cfg, n):
-    """(n,) the damping floor k0 in use: nclptc.k0 capped per period, min(k0, k0_dt_max /
-    run.dt) (a named departure, docs/method.md §12.4): at the shipped 1 ms, k0 = 100 s^-1 is
-    k0 dt = 0.1 exactly and unchanged; at 5 ms it becomes 20 s^-1 instead of k0 dt = 0.5,
-    which diverged within 85 ms on Case 1."""
-    nc = cfg["nclptc"]
-    k0 = np.broadcast_to(np.asarray(nc["k0"] if nc["k0"] is not None else 100.0, float), (n,))
-    return np.minimum(k0, nc["k0_dt_max"] / cfg["run"]["dt"])
-
-
 def make_controller(name, cfg, arm, theta_true, dtype):
-    """(controller, gains) for one of CONTROLLERS; ConfigError for any other name."""
-    check_controller(name)
-    n, m, dt = arm.n, arm.m, cfg["run"]["dt"]
+    """(controller, gains) of the registered controller `name` (ConfigError for any other):
+    its registry entry's builder, given its own validated table and a BuildContext of the
+    shared ones."""
+    entry = registry.get(name)
+    m = arm.m
     f = lambda v: jnp.asarray(v, dtype)
     cc = cfg["controller"]
-    scale = nominal_scale(cfg, theta_true, m)
-    Lam, tau_max = f(cc["Lambda"]), f(cc["tau_max"])
     lc = cfg["learning"]
-    theta0 = f(theta_hat0(cfg, theta_true, m)) if lc["Gamma"] is not None else f(np.zeros(m))
-    if name == "nclptc":
-        g = cfg["nclptc"]
-        k, lam, mu = g["k"], g["lam"], g["mu"]
-        bound = np.asarray(omega_bound(k, lam, mu))
-        omega = np.where(g["omega"] > 0, g["omega"], g["omega_factor"] * bound)
-        smc = NFPTSMGains(f(k), f(lam), f(mu), f(omega), f(g["Ts"]), f(g["delta"]))
-        gains = nclptc.NCLPTCGains(make_ppf(cfg, dtype), smc, f(g["Tc"]), f(g["eta"]), f(g["Gamma_s"]), Lam, f(damping_floor(cfg, n)),
-                               f(g["K_r"]), f(g["delta_r"]), f(g["kappa_cap"]), tau_max, theta0,
-                               learning_gains(cfg, scale, dtype, m))
-        ctrl = nclptc.NCLPTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], switch=g["switch"], learning_step=lc["step"],
-                         freeze=lc["freeze"], learn=lc["learn"], monitor=lc["monitor"],
-                         eigh=lc["eigh"], refresh=lc["refresh"])
-        return ctrl, gains
-    if name == "ftsmc":
-        g = cfg["ftsmc"]
-        gains = baselines.FTSMCGains(f(g["p"]), f(g["r"]), f(g["k"]), f(g["delta"]), f(g["sigma"]), f(g["Ka"]), f(g["Kb"]),
-                             f(g["Kc"]), Lam, f(scale), tau_max)
-        return baselines.FTSMC(arm, dt), gains
-    if name == "ftsmppc":
-        g = cfg["ftsmppc"]
-        gains = baselines.FTSMPPCGains(make_ppf(cfg, dtype), f(g["r"]), f(g["p"]), f(g["k"]), f(g["sigma"]), f(g["delta"]),
-                               f(g["K0"]), f(g["K1"]), f(g["K2"]), Lam, f(scale), tau_max)
-        return baselines.FTSMPPC(arm, dt), gains
-    lg = learning_gains(cfg, scale, dtype, m)
-    nc = cfg["nclptc"]
-    k0 = damping_floor(cfg, n)
-    if name == "gclftc":
-        g = cfg["gclftc"]
-        gains = baselines.GCLFTCGains(f(g["p"]), f(g["r"]), f(cfg["ftsmc"]["delta"]), f(g["Ka"]), f(g["Kb"]), f(g["k1"]),
-                              f(g["k2"]), f(k0), f(np.ones(n)), Lam, f(nc["kappa_cap"]), f(g["eps_gain"]), theta0,
-                              tau_max, lg)
-        return baselines.GCLFTC(arm, dt, t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"], eigh=lc["eigh"],
-                        refresh=lc["refresh"]), gains
-    g = cfg[name]  # slotine_li or composite_learning (the name was checked above)
-    lg = lg._replace(Gamma=f(g["Gamma"] * scale**2))
-    kappa = g.get("kappa", 0.0) if name == "composite_learning" else 0.0
-    gains = baselines.SlotineLiGains(f(g["Lambda_e"]), f(g["KD"]), Lam, theta0, tau_max, f(kappa), lg)
-    ctrl = baselines.SlotineLi(arm, dt, composite=(name == "composite_learning"), t_d=lc["t_d"], blocks=lc["blocks"],
-                       freeze=lc["freeze"], name=name, eigh=lc["eigh"],
-                       refresh=lc["refresh"])
-    return ctrl, gains
+    theta0 = theta_hat0(cfg, theta_true, m) if lc["Gamma"] is not None else np.zeros(m)
+    ctx = registry.BuildContext(cfg=cfg, arm=arm, n=arm.n, m=m, dt=cfg["run"]["dt"], dtype=dtype,
+                                ppf=make_ppf(cfg, dtype), Lambda=f(cc["Lambda"]), tau_max=f(cc["tau_max"]),
+                                scale=nominal_scale(cfg, theta_true, m), theta_hat0=f(theta0))
+    return entry.build(ctx, cfg[name])
 
 
 def make_plant(cfg, arm, phys, dtype):
@@ -258,35 +192,27 @@ def build(cfg, controller: str | None = None) -> Built:
         after = plant_params
     run = cfg["run"]
     steps = int(round(run["horizon"] / run["dt"]))
-    scn = rollout.Scenario(plant, ctrl, run["dt"], steps, run["record_every"], cfg["faults"]["delay_steps"])
+    scn = rollout.Scenario(plant=plant, controller=ctrl, dt=run["dt"], steps=steps, record_every=run["record_every"],
+                           delay=cfg["faults"]["delay_steps"])
     ref = make_reference(cfg, dtype)
     q_d0 = np.asarray(references.derivatives(ref, jnp.asarray(0.0, dtype))[0])
     q0 = jnp.asarray(q_d0 + cfg["initial"]["e0"], dtype)
     qd0 = jnp.asarray(cfg["initial"]["qd0"], dtype)
     fc = cfg["faults"]
     f = lambda v: jnp.asarray(v, dtype)
-    faults = rollout.Faults(f(fc["d_amp"]), f(fc["d_freq"]), f(fc["d_phase"]), f(fc["d_bias"]), f(fc["noise_q"]),
-                       f(fc["noise_qd"]), f(fc["plant_tau_max"]), f(fc["payload_time"]))
-    params = rollout.RolloutParams(gains, plant_params, after, ref, q0, qd0, make_ppf(cfg, dtype), faults,
-                              jax.random.PRNGKey(run["seed"]))
-    # Tf_bound: NCLPTC's predefined-time bound T_f <= T_s + T_c + T_e on the identification
-    # (and hence convergence) time. None where no such bound exists: the other controllers
-    # have none, and with learning.freeze = "best" the excitation window is the best-excited
-    # one seen so far, taken at a data-dependent time (any block end, also after the
-    # configured T_e), so T_s + T_c + T_e from the configured T_e is not a bound. (A NaN from
-    # a missing T_s / T_c / T_e also becomes None in metrics.json.)
-    Tf_bound = None
-    if name == "nclptc" and cfg["learning"]["freeze"] == "fixed":
-        nc = cfg["nclptc"]
-        Ts = float(np.max(nc["Ts"])) if nc["Ts"] is not None else float("nan")
-        Tc = float(nc["Tc"]) if nc["Tc"] is not None else float("nan")
-        T_e = float(cfg["learning"]["T_e"]) if cfg["learning"]["T_e"] is not None else float("nan")
-        Tf_bound = Ts + Tc + T_e
+    faults = rollout.Faults(**{k: f(fc[k]) for k in rollout.Faults._fields})
+    params = rollout.RolloutParams(gains=gains, plant_params=plant_params, plant_params_after=after, ref=ref, q0=q0,
+                                   qd0=qd0, ppf=make_ppf(cfg, dtype), faults=faults, key=jax.random.PRNGKey(run["seed"]))
+    # Tf_bound: a predefined bound on the identification (and hence convergence) time, from
+    # the controller's registry entry (NCLPTC: T_s + T_c + T_e with freeze = "fixed"); None
+    # where the controller has none.
+    entry = registry.get(name)
+    Tf_bound = entry.time_bound(cfg) if entry.time_bound is not None else None
     names = getattr(arm, "param_names", tuple(f"theta{i + 1}" for i in range(arm.m)))
     # the payload change as the rollout makes it: plant_params_after = theta * payload_scale
     # for the closed-form plant, none for MJX (config: payload changes need the closed form)
     pt, ps = float(fc["payload_time"]), float(fc["payload_scale"])
     changes = cfg["plant"]["kind"] == "closed_form" and math.isfinite(pt) and ps != 1.0
     theta_after = np.asarray(theta_true, dtype=np.float64) * ps if changes else None
-    return Built(scn, params, arm, np.asarray(theta_true), names, dtype, Tf_bound, theta_after,
-                 pt if changes else math.inf)
+    return Built(scenario=scn, params=params, arm=arm, theta=np.asarray(theta_true), param_names=names, dtype=dtype,
+                 Tf_bound=Tf_bound, theta_after=theta_after, payload_time=pt if changes else math.inf)

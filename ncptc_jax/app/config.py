@@ -8,49 +8,26 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 
-class ConfigError(ValueError):
-    """A configuration problem: `field` is the dotted path, the message says what is allowed."""
-
-    def __init__(self, field: str, msg: str):
-        super().__init__(f"{field}: {msg}")
-        self.field = field
-
+from ncptc_jax import controllers as _controllers  # registers the library's controllers
+from ncptc_jax.controllers import registry
+from ncptc_jax.controllers.registry import (GAIN, GAIN0, GAIN_MAX, INF, LAM_MAX, NONNEG, POS, REQUIRED, STIFF,  # noqa: F401
+                                           STIFF_MAX, UNIT_OPEN, ConfigError, Field)
+from ncptc_jax.controllers.registry import rng as _rng
 
 # ----------------------------------------------------------------------------- schema
-# A field spec: (kind, default, constraint). kind: 'float' | 'int' | 'str' | 'bool' |
-# 'vec_n' (float or list of n floats) | 'vec' (list of floats, any length) | 'mat' | 'any'.
-# constraint: None, a (lo, hi, lo_open, hi_open) range, or a tuple of allowed strings.
-REQUIRED = object()
-INF = math.inf
-
-
-def _rng(lo=-INF, hi=INF, lo_open=False, hi_open=False):
-    return ("range", lo, hi, lo_open, hi_open)
-
-
-POS = _rng(0.0, INF, True)
-NONNEG = _rng(0.0)
-UNIT_OPEN = _rng(0.0, 1.0, True, True)
-# Upper bounds of the gains. GAIN_MAX: the feedback and adaptation gains (k, mu, Gamma, KD,
-# ...; the shipped configs use at most 100): beyond 1e6 a gain times a rate or a squared
-# error leaves float32's useful range at any dt, so a larger value is a typo, not a tuning.
-# STIFF_MAX: the gains of the implicit (backward-Euler) terms, c_eps and kappa, shipped at
-# 1e9 on purpose (README). LAM_MAX: e^(lam/2e) enters omega's bound (sliding.omega_bound):
-# lam = 100 already gives omega k ~ 1e8, and past lam ~ 480 it overflows float32.
-GAIN_MAX = 1e6
-STIFF_MAX = 1e12
-LAM_MAX = 100.0
-GAIN = _rng(0.0, GAIN_MAX, True)
-GAIN0 = _rng(0.0, GAIN_MAX)  # a gain that may be 0 (the term off)
-STIFF = _rng(0.0, STIFF_MAX, True)
-
-SCHEMA: dict[str, dict[str, tuple]] = {
+# A field spec: (kind, default, constraint) or a registry.Field (the same three and a doc
+# line). kind: 'float' | 'int' | 'str' | 'bool' | 'vec_n' (float or list of n floats) |
+# 'vec' (list of floats, any length) | 'mat' | 'any'. constraint: None, a (lo, hi, lo_open,
+# hi_open) range, or a tuple of allowed strings. The common tables are here; each
+# controller's table is its registry entry's `section` (SCHEMA below merges them).
+COMMON: dict[str, dict[str, tuple]] = {
     "run": {
         "dt": ("float", 0.001, _rng(1e-5, 0.1)),
         "horizon": ("float", REQUIRED, _rng(0.0, 600.0, True)),
@@ -90,27 +67,19 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "chi0": ("vec_n", REQUIRED, POS), "chi_inf": ("vec_n", REQUIRED, POS),
         "l": ("vec_n", REQUIRED, _rng(1.0, INF, True)), "T": ("vec_n", REQUIRED, POS),
         "vartheta": ("vec_n", REQUIRED, UNIT_OPEN),
+        # after an error leaves its bounds: "reinit" restarts the performance function of
+        # that joint from the current error (ppf.reinit_outside, docs/method.md §12.12);
+        # "none" is the paper's (the clamped transform, no position feedback outside)
+        "recovery": ("str", "reinit", ("reinit", "none")),
+        "recovery_fraction": ("float", 0.5, UNIT_OPEN),  # where the error starts in the new bounds
     },
     "controller": {
-        "name": ("str", "nclptc", ("nclptc", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning")),
-        "compare": ("any", ["nclptc", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning"], None),
+        # choices and default: the registered controllers (SCHEMA fills them in)
+        "name": ("str", "nclptc", None),
+        "compare": ("any", None, None),
         "tau_max": ("vec_n", INF, POS),
         "Lambda": ("vec_n", REQUIRED, POS),
         "theta_nominal": ("vec", [], None),
-    },
-    "nclptc": {
-        "k": ("vec_n", REQUIRED, GAIN), "lam": ("vec_n", REQUIRED, _rng(0.0, LAM_MAX, True)),
-        "mu": ("vec_n", REQUIRED, GAIN),
-        "omega": ("vec_n", 0.0, GAIN0), "omega_factor": ("float", 1.05, _rng(1.0, 1e3)),
-        "Ts": ("vec_n", REQUIRED, POS), "delta": ("vec_n", 0.05, POS),
-        "switch": ("str", "sat", ("sat", "tanh", "softsat")),
-        "Tc": ("float", REQUIRED, POS), "eta": ("float", REQUIRED, UNIT_OPEN),
-        "Gamma_s": ("vec_n", 1.0, GAIN), "k0": ("vec_n", 100.0, GAIN0),
-        "K_r": ("vec_n", 0.0, GAIN0), "delta_r": ("vec_n", 1.0, POS),
-        "kappa_cap": ("float", 0.5, _rng(0.0, 2.0, True)),
-        # the damping floor per period: k0 is used as min(k0, k0_dt_max / run.dt), so a
-        # longer period cannot push k0 dt towards the sampled-data limit (README, Robustness)
-        "k0_dt_max": ("float", 0.1, _rng(0.0, 2.0, True)),
     },
     "learning": {
         "Gamma": ("float", REQUIRED, GAIN),
@@ -123,26 +92,10 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "lower": ("str", "zero", ("zero", "symmetric")), "learn": ("bool", True, None),
         "monitor": ("bool", True, None), "eigh": ("str", "lapack", ("lapack", "jacobi")),
         "refresh": ("str", "step", ("step", "block")),
-    },
-    "ftsmc": {
-        "p": ("float", 0.7, UNIT_OPEN), "r": ("float", 2.3, _rng(1.0, INF, True)), "k": ("float", 3.0, GAIN),
-        "delta": ("float", 0.03, POS), "sigma": ("float", 2.5, _rng(1.0, INF, True)),
-        "Ka": ("vec_n", 3.0, GAIN), "Kb": ("vec_n", 2.0, GAIN), "Kc": ("vec_n", 6.0, GAIN),
-    },
-    "ftsmppc": {
-        "r": ("float", 2.8, _rng(1.0, INF, True)), "p": ("float", 0.9, UNIT_OPEN), "k": ("float", 3.0, GAIN),
-        "sigma": ("float", 3.2, _rng(1.0, INF, True)), "delta": ("float", 0.02, POS),
-        "K0": ("vec_n", 3.0, GAIN), "K1": ("vec_n", 0.003, GAIN), "K2": ("vec_n", 0.2, GAIN),
-    },
-    "gclftc": {
-        "p": ("float", 0.7, UNIT_OPEN), "r": ("float", 2.3, _rng(1.0, INF, True)),
-        "Ka": ("vec_n", 3.0, GAIN), "Kb": ("vec_n", 2.0, GAIN), "k1": ("float", 5.0, GAIN), "k2": ("float", 5.0, GAIN),
-        "eps_gain": ("float", 1e9, STIFF),
-    },
-    "slotine_li": {"Lambda_e": ("vec_n", 10.0, GAIN), "KD": ("vec_n", 100.0, GAIN), "Gamma": ("float", 0.8, GAIN)},
-    "composite_learning": {
-        "Lambda_e": ("vec_n", 10.0, GAIN), "KD": ("vec_n", 100.0, GAIN), "Gamma": ("float", 0.8, GAIN),
-        "kappa": ("float", 1e9, STIFF),
+        # the IE test's excitation level (learning.lambda_min_normalised, docs/method.md §12.13):
+        # "trace" lambda_min(D Theta D) / mean eigenvalue, in [0, 1], the same meaning on any
+        # arm; "scale" lambda_min(D Theta D) (the earlier definition, arm-dependent units)
+        "ie_normalisation": ("str", "trace", ("trace", "scale")),
     },
     "tuning": {
         "iters": ("int", 30, _rng(1, 100_000)), "batch": ("int", 8, _rng(1, 1 << 20)),
@@ -175,7 +128,39 @@ SCHEMA: dict[str, dict[str, tuple]] = {
 INF_OK = {"controller.tau_max", "tuning.tau_max", "faults.plant_tau_max", "faults.payload_time",
           "realtime.tau_max", "realtime.rate_max"}
 
-OPTIONAL_SECTIONS = {"realtime", "tuning", "ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning", "faults", "nclptc", "learning"}
+
+
+class _Schema(Mapping):
+    """The live schema: the common tables, then every registered controller's table (so a
+    controller registered at run time is configurable at once). controller.name's choices
+    and controller.compare's default are the registered names."""
+
+    def _tables(self):
+        names = registry.names()
+        out = dict(COMMON)
+        out["controller"] = dict(COMMON["controller"], name=("str", "nclptc", names), compare=("any", list(names), None))
+        for name in names:
+            out[name] = registry.get(name).section
+        return out
+
+    def __getitem__(self, key):
+        return self._tables()[key]
+
+    def __iter__(self):
+        return iter(self._tables())
+
+    def __len__(self):
+        return len(self._tables())
+
+
+SCHEMA = _Schema()
+assert set(COMMON) <= registry.RESERVED, "a common config table must be reserved in the registry"
+
+
+def optional_sections() -> set[str]:
+    """Tables that may be left out even where they have required fields: their fields are
+    then None (a controller's table is needed only when that controller runs)."""
+    return {"realtime", "tuning", "faults", "learning", *registry.names()}
 
 
 def _fmt_range(c):
@@ -298,10 +283,11 @@ def validate(raw: dict) -> dict:
             raise ConfigError(sec, f"unknown section; allowed: {sorted(SCHEMA)}")
     n = arm_dof(raw)
     out: dict[str, dict[str, Any]] = {}
+    optional = optional_sections()
     for sec, fields in SCHEMA.items():
         given = raw.get(sec)
         if given is None:
-            if sec not in OPTIONAL_SECTIONS and any(d is REQUIRED for _, d, _ in fields.values()):
+            if sec not in optional and any(spec[1] is REQUIRED for spec in fields.values()):
                 raise ConfigError(sec, "section is missing")
             given = {}
         if not isinstance(given, dict):
@@ -310,12 +296,13 @@ def validate(raw: dict) -> dict:
             if key not in fields:
                 raise ConfigError(f"{sec}.{key}", f"unknown key; allowed: {sorted(fields)}")
         res = {}
-        for key, (kind, default, c) in fields.items():
+        for key, spec in fields.items():
+            kind, default, c = spec[0], spec[1], spec[2]
             field = f"{sec}.{key}"
             if key in given:
                 res[key] = _coerce(field, kind, given[key], c, n)
             elif default is REQUIRED:
-                if sec in OPTIONAL_SECTIONS and sec not in raw:
+                if sec in optional and sec not in raw:
                     res[key] = None
                 else:
                     raise ConfigError(field, "missing required field")
@@ -377,27 +364,19 @@ def _check_relations(c: dict) -> None:
     comp = c["controller"]["compare"]
     if not isinstance(comp, list) or not all(isinstance(x, str) and x in allowed for x in comp) or not comp:
         raise ConfigError("controller.compare", f"must be a non-empty list drawn from {list(allowed)}")
-    if ctrl_needed & {"nclptc", "gclftc", "composite_learning"}:
-        for sec in ("learning",):
-            if c[sec]["Gamma"] is None:
-                raise ConfigError(sec, "section is missing (needed by the learning controllers)")
+    entries = [registry.get(x, "controller.compare") for x in sorted(ctrl_needed)]
+    if any(e.uses_learning for e in entries):
+        if c["learning"]["Gamma"] is None:
+            raise ConfigError("learning", "section is missing (needed by the learning controllers: "
+                              f"{[e.name for e in entries if e.uses_learning]})")
         if c["learning"]["T_e"] > r["horizon"]:
             raise ConfigError("learning.T_e", f"must be <= run.horizon = {r['horizon']:g}")
-    if "nclptc" in ctrl_needed:
-        g = c["nclptc"]
-        if g["k"] is None:
-            raise ConfigError("nclptc", "section is missing (needed by controller 'nclptc')")
-        for i in range(n):
-            iota = g["lam"][i] / (1.0 + g["mu"][i])
-            if not iota > 1.0:
-                raise ConfigError(f"nclptc.lam[{i}]", f"must satisfy lam > 1 + mu = {1 + g['mu'][i]:g} (iota = lam/(1+mu) > 1); got {g['lam'][i]:g}")
-            den = g["k"][i] * (iota - 1.0)
-            bound = (1.0 / den if den > 0 else INF) + math.exp(g["lam"][i] / (2 * math.e)) / g["k"][i]
-            if not math.isfinite(g["omega_factor"] * bound):
-                raise ConfigError(f"nclptc.k[{i}]", f"omega's bound 1/(k(iota-1)) + e^(lam/2e)/k is not finite "
-                                  f"(k = {g['k'][i]:g}, iota - 1 = {iota - 1:g})")
-            if g["omega"][i] != 0.0 and g["omega"][i] < bound:
-                raise ConfigError(f"nclptc.omega[{i}]", f"must be >= 1/(k(iota-1)) + e^(lam/2e)/k = {bound:.6g} (or 0 for omega_factor x bound); got {g['omega'][i]:g}")
+    for e in entries:  # each controller's own table: present where required, then its relations
+        sec = c[e.name]
+        if any(sec[k] is None for k in e.section):
+            raise ConfigError(e.name, f"section is missing (needed by controller {e.name!r})")
+        if e.check is not None:
+            e.check(c, sec)
     if c["arm"]["kind"] == "two_link":  # an MJCF arm's parameter count is checked in build (it loads the arm)
         from ncptc_jax.models.two_link import PARAM_NAMES
 
@@ -413,11 +392,9 @@ def _check_relations(c: dict) -> None:
 
 
 def check_controller(name, field: str = "controller") -> str:
-    """`name` if it is a controller (SCHEMA's controller.name choices), else ConfigError.
-    For the command line's --controller / --controllers, before anything is built."""
-    allowed = list(SCHEMA["controller"]["name"][2])
-    if name not in allowed:
-        raise ConfigError(field, f"unknown controller {name!r}; allowed: {allowed}")
+    """`name` if it is a registered controller, else ConfigError naming `field`. For the
+    command line's --controller / --controllers, before anything is built."""
+    registry.get(name, field)
     return name
 
 
@@ -425,32 +402,20 @@ def config_warnings(cfg: dict, controllers=None) -> list[str]:
     """Warnings for a validated config: values that are allowed but have no effect.
 
     controllers: the controllers that will run (default controller.name and
-    controller.compare). Each warning is one line `FIELD: why`; the command line prints
-    them to stderr and `ncptc run` records them in metrics.json under `warnings`. Checks
-    of a value given explicitly (omega_factor) read cfg["_raw"], set by :func:`load`.
+    controller.compare). Each warning is one line `FIELD: why` (each controller's entry
+    gives its own); the command line prints them to stderr and `ncptc run` records them in
+    metrics.json under `warnings`. Checks of a value given explicitly read cfg["_raw"], set
+    by :func:`load`.
     """
     cc = cfg["controller"]
     if controllers is None:
         controllers = [cc["name"], *(cc["compare"] or [])]
     out = []
-    g = cfg["nclptc"]
-    raw_nc = (cfg.get("_raw") or {}).get("nclptc", {})
-    if "nclptc" in controllers and g["k"] is not None:
-        auto = [i for i in range(cfg["n"]) if g["omega"][i] == 0.0]
-        if auto:
-            out.append(f"nclptc.k: no effect on joint(s) {auto}, where nclptc.omega = 0 (automatic omega = "
-                       f"omega_factor x (1/(k(iota-1)) + e^(lam/2e)/k)): the gain omega k / Ts of phi (eq. 28) "
-                       f"is then omega_factor x (1/(iota-1) + e^(lam/2e)) / Ts whatever k is; give nclptc.omega "
-                       f"to make k count")
-        k0 = np.asarray(g["k0"], float)
-        capped = [i for i in range(cfg["n"]) if k0[i] * cfg["run"]["dt"] > g["k0_dt_max"] * (1 + 1e-12)]
-        if capped:
-            out.append(f"nclptc.k0: capped at nclptc.k0_dt_max / run.dt = {g['k0_dt_max'] / cfg['run']['dt']:g} "
-                       f"1/s on joint(s) {capped} (k0 dt <= {g['k0_dt_max']:g}; the configured {k0.max():g} at "
-                       f"dt = {cfg['run']['dt']:g} s would be k0 dt = {k0.max() * cfg['run']['dt']:g})")
-        if not auto and "omega_factor" in raw_nc:
-            out.append("nclptc.omega_factor: no effect, nclptc.omega is given for every joint "
-                       "(omega_factor scales the automatic omega only)")
+    for name in dict.fromkeys(controllers):
+        e = registry.get(name)
+        sec = cfg.get(name)
+        if e.warnings is not None and sec is not None and not any(v is None for v in sec.values()):
+            out.extend(e.warnings(cfg, sec))
     return out
 
 
@@ -482,9 +447,49 @@ def read_raw(path, _depth=0) -> dict:
     return raw
 
 
-def load(path) -> dict:
-    """Read and validate a TOML config file. Raises ConfigError (also for unreadable files)."""
-    raw = read_raw(path)
+def apply_overrides(raw: dict, overrides: dict | None) -> dict:
+    """A copy of the parsed TOML dict `raw` with `overrides` ({"section.key": value}, TOML
+    values: numbers, strings, lists) written in. Overriding `run.horizon` below the
+    configured `learning.T_e` also lowers T_e to the new horizon (T_e <= horizon is
+    required), so a shorter run of a config needs one override."""
+    import copy
+
+    raw = copy.deepcopy(raw)
+    for key, v in (overrides or {}).items():
+        if not isinstance(key, str) or key.count(".") != 1:
+            raise ConfigError(str(key), "an override is named 'section.key'")
+        sec, k = key.split(".")
+        if not isinstance(raw.setdefault(sec, {}), dict):
+            raise ConfigError(sec, "must be a table")
+        raw[sec][k] = v.tolist() if isinstance(v, np.ndarray) else v
+    if "run.horizon" in (overrides or {}) and "learning.T_e" not in overrides:
+        lc = raw.get("learning")
+        if isinstance(lc, dict) and _is_num(lc.get("T_e")) and _is_num(raw["run"]["horizon"]):
+            lc["T_e"] = min(lc["T_e"], raw["run"]["horizon"])
+    return raw
+
+
+def resolve_path(path) -> Path:
+    """`path` itself if it is a file, else the shipped config of that name
+    ('case1_regulation', 'faults/case1_disturbance'; app/shipped.py)."""
+    p = Path(path)
+    if p.is_file() or p.suffix == ".toml" and p.parent != Path("."):
+        return p
+    from ncptc_jax.app.shipped import shipped_config
+
+    try:
+        return shipped_config(str(path))
+    except FileNotFoundError:
+        return p  # read_raw reports it
+
+
+def load(path, overrides: dict | None = None) -> dict:
+    """Read and validate a TOML config: a file, or a shipped config by name
+    ('case1_regulation'). `overrides`: {"section.key": value} applied before validation
+    (`apply_overrides`), so they are checked like the file's own fields. Raises
+    ConfigError (also for unreadable files)."""
+    path = resolve_path(path)
+    raw = apply_overrides(read_raw(path), overrides)
     cfg = validate(raw)
     cfg["_raw"] = raw
     cfg["_path"] = str(path)

@@ -101,18 +101,26 @@ def comparison_figures(runs: dict, outdir):
     any_arr = next(iter(runs.values()))
     t = any_arr["t"]
     n = any_arr["q"].shape[1]
-    fig, ax = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True, squeeze=False)
+    # left: e with the bounds (Figs. 3/4); right: |e| on a log scale against the nearer
+    # bound, where steady states that look like a flat 0 on the left differ by decades
+    fig, ax = plt.subplots(n, 2, figsize=(13, 2.6 * n), sharex=True, squeeze=False)
     for j in range(n):
-        a = ax[j, 0]
+        a, b = ax[j, 0], ax[j, 1]
         for name, r in runs.items():
-            a.plot(t, (r["q"] - r["q_d"])[:, j], lw=1, label=name)
+            e = (r["q"] - r["q_d"])[:, j]
+            a.plot(t, e, lw=1, label=name)
+            b.semilogy(t, np.abs(e) + 1e-12, lw=1, label=name)
         a.plot(t, any_arr["lower"][:, j], "k--", lw=0.8, label="bounds")
         a.plot(t, any_arr["upper"][:, j], "k--", lw=0.8)
+        b.semilogy(t, np.minimum(-any_arr["lower"][:, j], any_arr["upper"][:, j]), "k--", lw=0.8, label="nearer bound")
         hi = 1.5 * max(np.max(np.abs(any_arr["lower"][:, j])), np.max(np.abs(any_arr["upper"][:, j])))
         a.set_ylim(-hi, hi)
         a.set_ylabel(f"e{j + 1} [rad]")
+        b.set_ylabel(f"|e{j + 1}| [rad]")
+        b.set_ylim(1e-9, None)
     ax[0, 0].legend(fontsize=7, ncol=3)
     ax[-1, 0].set_xlabel("t [s]")
+    ax[-1, 1].set_xlabel("t [s]")
     _save(fig, outdir / "errors_all.png")
 
     fig, a = plt.subplots(figsize=(8, 3))

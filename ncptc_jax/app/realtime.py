@@ -319,5 +319,5 @@ def loop_metrics(rt: RealTimeController, rec: dict):
     traj = rollout.Trajectory(record, jax.tree_util.tree_map(np.asarray, met), th[-1])
     horizon = len(rec["t"]) * rt.dt
     out = _metrics.compute(traj, b.theta, horizon, b.Tf_bound, np.asarray(d_lo), np.asarray(d_hi),
-                           np.asarray(p.ppf.chi_inf), learns=b.scenario.controller.learns)
+                           np.asarray(p.ppf.chi_inf), learns=b.scenario.controller.learns, dt=rt.dt)
     return out, traj

@@ -173,6 +173,6 @@ def gains_from_built(b):
         Ts=f(g.smc.Ts), delta=f(g.smc.delta), Tc=float(g.Tc), eta=float(g.eta), Gamma_s=f(g.Gamma_s),
         Lambda=f(g.Lambda), k0=f(g.k0), kappa_cap=float(g.kappa_cap), theta_hat0=f(g.theta_hat0),
         blocks=b.scenario.controller.blocks, block_steps=b.scenario.controller.block_steps,
-        learn=dict(a=float(lg.a), T_e=float(lg.T_e), Gamma=f(lg.Gamma), eps_gain=float(lg.eps_gain), eta=float(lg.eta),
-                   Tc=float(lg.Tc), v_floor=float(lg.v_floor), lower=f(lg.lower), upper=f(lg.upper)),
+        learn=dict(a=float(lg.a), T_e=float(lg.T_e), Gamma=f(lg.Gamma), eps_gain=float(lg.eps_gain), eta=float(g.eta),
+                   Tc=float(g.Tc), v_floor=float(lg.v_floor), lower=f(lg.lower), upper=f(lg.upper)),
     ), dict(times=f(p.ref.times), levels=f(p.ref.levels), wn=float(p.ref.wn))

@@ -36,8 +36,12 @@ import jax.numpy as jnp
 from ncptc_jax.laws import learning
 from ncptc_jax.laws import references
 from ncptc_jax.laws._numerics import safe_pow_abs, sat
-from ncptc_jax.controllers.base import StepInfo
-from ncptc_jax.laws.ppf import PPFParams, bounds_from_initial_error, transform
+import numpy as np
+
+from ncptc_jax.controllers import registry
+from ncptc_jax.controllers.base import StepInfo, damping_floor, learning_gains, window_options
+from ncptc_jax.controllers.registry import ABOVE_ONE, GAIN, GAIN0, POS, STIFF, UNIT_OPEN, Field, rng
+from ncptc_jax.laws.ppf import PPFParams, bounds_from_initial_error, reinit_outside, transform
 
 
 def sig(x, p):
@@ -96,7 +100,7 @@ def _cl_data(ctrl, lg, st: CLState, t, q, qd):
     filt = learning.filter_advance(lg.a, ctrl.dt, st.filt, Y1, Y2)
     Wf = learning.filtered_regressor(lg.a, filt, Y1)
     exc = learning.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True,
-                            refresh=ctrl.refresh, step_eigh=ctrl.eigh)
+                            refresh=ctrl.refresh, step_eigh=ctrl.eigh, ie_norm=ctrl.ie_norm)
     return filt, exc
 
 
@@ -146,42 +150,53 @@ class FTSMC:
 # ----------------------------------------------------------------------------- FTSMPPC
 class FTSMPPCGains(NamedTuple):
     ppf: PPFParams
-    r: jax.Array
     p: jax.Array
+    r: jax.Array
     k: jax.Array
-    sigma: jax.Array
     delta: jax.Array
+    sigma: jax.Array
     K0: jax.Array
     K1: jax.Array
     K2: jax.Array
     Lambda: jax.Array
     theta_nom: jax.Array
     tau_max: jax.Array
+    recovery_fraction: jax.Array  # the shared [ppf] recovery policy (as NCLPTC's)
 
 
 class PPCState(NamedTuple):
     theta_hat: jax.Array
     d_lo: jax.Array
     d_hi: jax.Array
+    chi0: jax.Array  # (n,) the performance function in use (recovery 'reinit'), as NCLPTCState
+    t_ppf: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
 class FTSMPPC:
+    """recovery: the shared [ppf] policy after a bound is crossed ('reinit' | 'none'), as NCLPTC's."""
+
     arm: Any
     dt: float
+    recovery: str = "reinit"
     name: str = "ftsmppc"
     learns: bool = False
 
     def init(self, g, t0, q0, qd0, ref):
         q_d, _, _ = references.derivatives(ref, t0)
         d_lo, d_hi = bounds_from_initial_error(g.ppf, q0 - q_d)
-        return PPCState(g.theta_nom, d_lo, d_hi)
+        return PPCState(theta_hat=g.theta_nom, d_lo=d_lo, d_hi=d_hi, chi0=g.ppf.chi0, t_ppf=jnp.zeros_like(g.ppf.chi0))
 
     def step(self, g: FTSMPPCGains, st, t, q, qd, ref):
+        pp = g.ppf._replace(chi0=st.chi0, t0=st.t_ppf)
+        if self.recovery == "reinit":
+            pp, _ = reinit_outside(pp, st.d_lo, st.d_hi, t, q - references.derivatives(ref, t)[0], g.recovery_fraction)
+        st = st._replace(chi0=pp.chi0, t_ppf=pp.t0)
+
         def qdr(tt, qq):
             q_d, qd_d, _ = references.derivatives(ref, tt)
             e = qq - q_d
-            tr = transform(g.ppf, st.d_lo, st.d_hi, tt, e)
+            tr = transform(pp, st.d_lo, st.d_hi, tt, e)
             z = tr.zeta
             return qd_d - tr.alpha * e - (g.K1 * sig(z, g.r) + g.K2 * sig_smooth(z, g.p, g.delta)) / tr.beta, e
 
@@ -221,6 +236,7 @@ class GCLFTC(_CompositeData):
     freeze: str = "fixed"
     eigh: str = "lapack"
     refresh: str = "step"
+    ie_norm: str = "trace"
     name: str = "gclftc"
     learns: bool = True
 
@@ -269,6 +285,7 @@ class SlotineLi(_CompositeData):
     freeze: str = "fixed"
     eigh: str = "lapack"
     refresh: str = "step"
+    ie_norm: str = "trace"
     name: str = "slotine_li"
     learns: bool = True
 
@@ -292,3 +309,115 @@ class SlotineLi(_CompositeData):
         tau = jnp.clip(Y @ theta - g.KD * g.Lambda * s, -g.tau_max, g.tau_max)
         filt = learning.filter_commit(filt, tau)
         return tau, CLState(theta, filt, exc), StepInfo(theta, exc.lam_bar, exc.ie_time)
+
+
+# ----------------------------------------------------------------------------- registry entries
+# Each controller's own config table and builder. The defaults are the reconstructions' gains
+# (docs/baselines.md); no builder reads another controller's table.
+def _nominal(ctx):
+    return ctx.f(ctx.scale)
+
+
+FTSMC_SECTION = {
+    "p": Field("float", 0.7, UNIT_OPEN, "fractional power p < 1 of the surface"),
+    "r": Field("float", 2.3, ABOVE_ONE, "power r > 1 of the surface"),
+    "k": Field("float", 3.0, GAIN, "switching gain of the reaching law"),
+    "delta": Field("float", 0.03, POS, "boundary layer of sig^p and of sat(s/delta)"),
+    "sigma": Field("float", 2.5, ABOVE_ONE, "power of the reaching law"),
+    "Ka": Field("vec_n", 3.0, GAIN, "gain of sig^r(e) in the surface"),
+    "Kb": Field("vec_n", 2.0, GAIN, "gain of sig^p(e) in the surface"),
+    "Kc": Field("vec_n", 6.0, GAIN, "linear gain of the reaching law"),
+}
+
+
+def _build_ftsmc(ctx, g):
+    f = ctx.f
+    gains = FTSMCGains(p=f(g["p"]), r=f(g["r"]), k=f(g["k"]), delta=f(g["delta"]), sigma=f(g["sigma"]),
+                       Ka=f(g["Ka"]), Kb=f(g["Kb"]), Kc=f(g["Kc"]), Lambda=ctx.Lambda, theta_nom=_nominal(ctx),
+                       tau_max=ctx.tau_max)
+    return FTSMC(ctx.arm, ctx.dt), gains
+
+
+FTSMPPC_SECTION = {
+    "p": Field("float", 0.9, UNIT_OPEN, "fractional power p < 1 of the surface"),
+    "r": Field("float", 2.8, ABOVE_ONE, "power r > 1 of the surface"),
+    "k": Field("float", 3.0, GAIN, "switching gain of the reaching law"),
+    "delta": Field("float", 0.02, POS, "boundary layer of sig^p and of sat(sigma/delta)"),
+    "sigma": Field("float", 3.2, ABOVE_ONE, "power of the reaching law"),
+    "K0": Field("vec_n", 3.0, GAIN, "linear gain of the reaching law"),
+    "K1": Field("vec_n", 0.003, GAIN, "gain of sig^r(zeta) in the surface"),
+    "K2": Field("vec_n", 0.2, GAIN, "gain of sig^p(zeta) in the surface"),
+}
+
+
+def _build_ftsmppc(ctx, g):
+    f = ctx.f
+    gains = FTSMPPCGains(ppf=ctx.ppf, p=f(g["p"]), r=f(g["r"]), k=f(g["k"]), delta=f(g["delta"]),
+                         sigma=f(g["sigma"]), K0=f(g["K0"]), K1=f(g["K1"]), K2=f(g["K2"]), Lambda=ctx.Lambda,
+                         theta_nom=_nominal(ctx), tau_max=ctx.tau_max,
+                         recovery_fraction=f(ctx.cfg["ppf"]["recovery_fraction"]))
+    return FTSMPPC(ctx.arm, ctx.dt, recovery=ctx.cfg["ppf"]["recovery"]), gains
+
+
+GCLFTC_SECTION = {
+    "p": Field("float", 0.7, UNIT_OPEN, "fractional power p < 1 of the surface"),
+    "r": Field("float", 2.3, ABOVE_ONE, "power r > 1 of the surface"),
+    "delta": Field("float", 0.03, POS, "boundary layer of sig^p in the surface"),
+    "Ka": Field("vec_n", 3.0, GAIN, "gain of sig^r(e) in the surface"),
+    "Kb": Field("vec_n", 2.0, GAIN, "gain of sig^p(e) in the surface"),
+    "k1": Field("float", 5.0, GAIN, "constant rate of the learning and feedback gains"),
+    "k2": Field("float", 5.0, GAIN, "rate per unit of V of the learning and feedback gains"),
+    "eps_gain": Field("float", 1e9, STIFF, "multiplier of the prediction-error term (implicit step)"),
+    "k0": Field("vec_n", 100.0, GAIN0, "damping floor [1/s] (as NCLPTC's, its own value)"),
+    "k0_dt_max": Field("float", 0.1, rng(0.0, 2.0, True), "k0 is used as min(k0, k0_dt_max / run.dt)"),
+    "kappa_cap": Field("float", 0.5, rng(0.0, 2.0, True), "cap of (k1 + k2 V_s) dt"),
+}
+
+
+def _build_gclftc(ctx, g):
+    f = ctx.f
+    gains = GCLFTCGains(p=f(g["p"]), r=f(g["r"]), delta=f(g["delta"]), Ka=f(g["Ka"]), Kb=f(g["Kb"]),
+                        k1=f(g["k1"]), k2=f(g["k2"]), k0=f(damping_floor(g["k0"], g["k0_dt_max"], ctx.dt, ctx.n)),
+                        Gamma_s=f(np.ones(ctx.n)), Lambda=ctx.Lambda, kappa_cap=f(g["kappa_cap"]),
+                        eps_gain=f(g["eps_gain"]), theta_hat0=ctx.theta_hat0, tau_max=ctx.tau_max,
+                        learn=learning_gains(ctx))
+    return GCLFTC(ctx.arm, ctx.dt, **window_options(ctx)), gains
+
+
+def _slotine_section(composite: bool):
+    sec = {
+        "Lambda_e": Field("vec_n", 10.0, GAIN, "slope of the sliding surface s = e' + Lambda_e e [1/s]"),
+        "KD": Field("vec_n", 100.0, GAIN, "feedback gain KD Lambda s [1/s]"),
+        "Gamma": Field("float", 0.8, GAIN, "adaptation gain (times the nominal scale squared)"),
+    }
+    if composite:
+        sec["kappa"] = Field("float", 1e9, STIFF, "gain of the prediction-error term (implicit step)")
+    return sec
+
+
+def _build_slotine(ctx, g, composite: bool, name: str):
+    f = ctx.f
+    gains = SlotineLiGains(Lambda_e=f(g["Lambda_e"]), KD=f(g["KD"]), Lambda=ctx.Lambda, theta_hat0=ctx.theta_hat0,
+                           tau_max=ctx.tau_max, kappa=f(g["kappa"] if composite else 0.0),
+                           learn=learning_gains(ctx, Gamma=g["Gamma"] * ctx.scale**2))
+    return SlotineLi(ctx.arm, ctx.dt, composite=composite, name=name, **window_options(ctx)), gains
+
+
+registry.register(registry.ControllerEntry(
+    name="ftsmc", summary="fast terminal sliding mode control on a fixed nominal model (reconstruction of [39])",
+    section=FTSMC_SECTION, build=_build_ftsmc, tuning=registry.MultiplierTuning(("k", "Ka", "Kb", "Kc"))))
+registry.register(registry.ControllerEntry(
+    name="ftsmppc", summary="FTSMC on the transformed error of the PPF (reconstruction of [37])",
+    section=FTSMPPC_SECTION, build=_build_ftsmppc, tuning=registry.MultiplierTuning(("k", "K0", "K1", "K2"))))
+registry.register(registry.ControllerEntry(
+    name="gclftc", summary="composite learning with rates in V (reconstruction of [19])",
+    section=GCLFTC_SECTION, build=_build_gclftc, tuning=registry.MultiplierTuning(("Ka", "Kb", "k1", "k2")),
+    uses_learning=True))
+registry.register(registry.ControllerEntry(
+    name="slotine_li", summary="Slotine-Li adaptive control",
+    section=_slotine_section(False), build=lambda ctx, g: _build_slotine(ctx, g, False, "slotine_li"),
+    tuning=registry.MultiplierTuning(("Lambda_e", "KD", "Gamma")), uses_learning=True))
+registry.register(registry.ControllerEntry(
+    name="composite_learning", summary="Pan & Yu's composite learning (Slotine-Li + prediction error)",
+    section=_slotine_section(True), build=lambda ctx, g: _build_slotine(ctx, g, True, "composite_learning"),
+    tuning=registry.MultiplierTuning(("Lambda_e", "KD", "Gamma")), uses_learning=True))

@@ -2,26 +2,34 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from ncptc_jax.laws import learning
 from ncptc_jax.laws import references
 from ncptc_jax.laws.torque import nclptc_torque
-from ncptc_jax.controllers.base import StepInfo
-from ncptc_jax.laws.ppf import PPFParams, bounds_from_initial_error
-from ncptc_jax.laws.sliding import NFPTSMGains, sliding
+from ncptc_jax.controllers import registry
+from ncptc_jax.controllers.base import StepInfo, damping_floor, learning_gains, window_options
+from ncptc_jax.controllers.registry import (GAIN, GAIN0, LAM_MAX, POS, REQUIRED, UNIT_OPEN, ConfigError, Field,
+                                           rng)
+from ncptc_jax.laws.ppf import PPFParams, bounds_from_initial_error, reinit_outside
+from ncptc_jax.laws.sliding import NFPTSMGains, omega_bound, sliding
 
 
 class NCLPTCGains(NamedTuple):
     """All traced numbers of NCLPTC.
 
-    ppf: PPFParams;  smc: NFPTSMGains;  Tc, eta: scalars of kappa(s) (eq. 35);
+    ppf: PPFParams;  smc: NFPTSMGains;  Tc, eta: scalars of kappa(s) (eq. 35) and of the learning
+    law's kappa_eps (eq. 27; learning.epsilon_gain): one home for both;
     Gamma_s: (n,) weights in V_s = s^2/(2 Gamma_s);  Lambda: (n,) nominal inertia [kg m^2];
     k0: (n,) damping floor [1/s];  K_r: (n,) robust gain [N m];  delta_r: (n,) its boundary
     layer in sigma [rad/s];  kappa_cap: scalar, cap of kappa*dt;  tau_max: (n,) torque limit;
-    theta_hat0: (m,) initial estimate;  learn: LearningGains.
+    theta_hat0: (m,) initial estimate;  learn: LearningGains;  recovery_fraction: scalar, where
+    the error starts in a restarted performance function (recovery 'reinit').
     """
 
     ppf: PPFParams
@@ -37,6 +45,7 @@ class NCLPTCGains(NamedTuple):
     tau_max: jax.Array
     theta_hat0: jax.Array
     learn: learning.LearningGains
+    recovery_fraction: jax.Array
 
 
 class NCLPTCState(NamedTuple):
@@ -45,6 +54,8 @@ class NCLPTCState(NamedTuple):
     d_hi: jax.Array  # (n,)
     filt: learning.FilterState
     exc: learning.ExcitationState
+    chi0: jax.Array  # (n,) chi(t0) of the performance function in use (ppf.chi0 until a restart)
+    t_ppf: jax.Array  # (n,) its time origin t0 (0 until a restart)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +69,10 @@ class NCLPTC:
     eigh: 'lapack' | 'jacobi', the eigensolver of the learning step (linalg; the monitor's
     lambda_min always uses the fused Jacobi sweep);  refresh: 'step' (Theta_bar follows the
     window every step, eq. 25) | 'block' (refreshed once per excitation block, with the
-    learning step's eigendecomposition: no eigensolve in the other steps; learning.py).
+    learning step's eigendecomposition: no eigensolve in the other steps; learning.py);
+    recovery: 'reinit' (a joint whose error leaves its bounds gets a restarted performance
+    function, ppf.reinit_outside) | 'none' (the paper's);  ie_norm: the IE test's
+    normalisation, 'trace' | 'scale' (learning.lambda_min_normalised).
     """
 
     arm: Any
@@ -72,6 +86,8 @@ class NCLPTC:
     monitor: bool = True
     eigh: str = "lapack"
     refresh: str = "step"
+    recovery: str = "reinit"
+    ie_norm: str = "trace"
     name: str = "nclptc"
     learns: bool = True
 
@@ -84,12 +100,17 @@ class NCLPTC:
         d_lo, d_hi = bounds_from_initial_error(g.ppf, q0 - q_d)
         filt = learning.filter_init(self.arm, q0, qd0)
         exc = learning.excitation_init(self.arm.m, self.blocks, q0.dtype)
-        return NCLPTCState(g.theta_hat0, d_lo, d_hi, filt, exc)
+        return NCLPTCState(theta_hat=g.theta_hat0, d_lo=d_lo, d_hi=d_hi, filt=filt, exc=exc, chi0=g.ppf.chi0,
+                           t_ppf=jnp.zeros_like(g.ppf.chi0))
 
     def step(self, g: NCLPTCGains, st: NCLPTCState, t, q, qd, ref):
         arm, dt = self.arm, self.dt
         with jax.named_scope("nclptc_sliding"):
-            sl = sliding(g.ppf, g.smc, st.d_lo, st.d_hi, ref, t, q, qd, self.switch)
+            pp = g.ppf._replace(chi0=st.chi0, t0=st.t_ppf)
+            if self.recovery == "reinit":
+                pp, _ = reinit_outside(pp, st.d_lo, st.d_hi, t, q - references.derivatives(ref, t)[0],
+                                       g.recovery_fraction)
+            sl = sliding(pp, g.smc, st.d_lo, st.d_hi, ref, t, q, qd, self.switch)
         with jax.named_scope("nclptc_regressor"):
             Y = arm.regressor(q, qd, sl.qd_r, sl.qdd_r)
             Y1, Y2 = learning.split_regressor(arm, q, qd)
@@ -97,11 +118,13 @@ class NCLPTC:
             Wf = learning.filtered_regressor(g.learn.a, filt, Y1)
         with jax.named_scope("nclptc_learning"):
             exc = learning.excitation_step(g.learn, st.exc, Wf, filt.tauf, t, dt, self.block_steps,
-                                    self.freeze, self.monitor, refresh=self.refresh, step_eigh=self.eigh)
+                                    self.freeze, self.monitor, refresh=self.refresh, step_eigh=self.eigh,
+                                    ie_norm=self.ie_norm)
             if self.learn:
                 theta_hat, _ = learning.composite_update(g.learn, st.theta_hat, exc.Theta_bar, exc.N_bar, Y,
                                                   sl.sigma, dt, self.learning_step, self.eigh,
-                                                  (exc.U, exc.s) if self.refresh == "block" else None)
+                                                  (exc.U, exc.s) if self.refresh == "block" else None,
+                                                  Tc=g.Tc, eta=g.eta)
             else:
                 theta_hat = st.theta_hat
         with jax.named_scope("nclptc_torque"):
@@ -109,4 +132,173 @@ class NCLPTC:
                                    g.K_r, g.delta_r, g.kappa_cap, g.tau_max, dt)
         filt = learning.filter_commit(filt, tau)
         info = StepInfo(theta_hat, exc.lam_bar, exc.ie_time)
-        return tau, NCLPTCState(theta_hat, st.d_lo, st.d_hi, filt, exc), info
+        return tau, st._replace(theta_hat=theta_hat, filt=filt, exc=exc, chi0=pp.chi0, t_ppf=pp.t0), info
+
+
+# ----------------------------------------------------------------------------- registry entry
+SECTION = {
+    "k": Field("vec_n", REQUIRED, GAIN, "k of the NFPTSM surface and of phi (eq. 28); no effect while omega = 0"),
+    "lam": Field("vec_n", REQUIRED, rng(0.0, LAM_MAX, True), "lambda of the NFPTSM surface; iota = lam/(1+mu) > 1"),
+    "mu": Field("vec_n", REQUIRED, GAIN, "mu of the NFPTSM surface"),
+    "omega": Field("vec_n", 0.0, GAIN0, "omega >= 1/(k(iota-1)) + e^(lam/2e)/k; 0: omega_factor x that bound"),
+    "omega_factor": Field("float", 1.05, rng(1.0, 1e3), "the automatic omega as a multiple of its bound"),
+    "Ts": Field("vec_n", REQUIRED, POS, "predefined time T_s of the sliding phase [s]"),
+    "delta": Field("vec_n", 0.05, POS, "boundary layer of the switch sat(zeta/delta)"),
+    "switch": Field("str", "sat", ("sat", "tanh", "softsat"), "the switch of the reaching law"),
+    "Tc": Field("float", REQUIRED, POS, "predefined time T_c of kappa(s) (eq. 35) and of the learning law's eps term [s]"),
+    "eta": Field("float", REQUIRED, UNIT_OPEN, "exponent eta of kappa(s) and of the eps term"),
+    "Gamma_s": Field("vec_n", 1.0, GAIN, "weights of V_s = s^2/(2 Gamma_s)"),
+    "k0": Field("vec_n", 100.0, GAIN0, "damping floor k0 [1/s] (docs/method.md §12.4)"),
+    "K_r": Field("vec_n", 0.0, GAIN0, "robust term gain [N m] (0: off)"),
+    "delta_r": Field("vec_n", 1.0, POS, "boundary layer of the robust term in sigma [rad/s]"),
+    "kappa_cap": Field("float", 0.5, rng(0.0, 2.0, True), "cap of kappa(s) dt"),
+    # the damping floor per period: k0 is used as min(k0, k0_dt_max / run.dt), so a longer
+    # period cannot push k0 dt towards the sampled-data limit (README, Robustness)
+    "k0_dt_max": Field("float", 0.1, rng(0.0, 2.0, True), "k0 is used as min(k0, k0_dt_max / run.dt)"),
+}
+
+
+def build(ctx, g):
+    """(NCLPTC, NCLPTCGains) from the validated `[nclptc]` table `g` (registry.BuildContext ctx)."""
+    f = ctx.f
+    k, lam, mu = g["k"], g["lam"], g["mu"]
+    bound = np.asarray(omega_bound(k, lam, mu))
+    omega = np.where(g["omega"] > 0, g["omega"], g["omega_factor"] * bound)
+    smc = NFPTSMGains(k=f(k), lam=f(lam), mu=f(mu), omega=f(omega), Ts=f(g["Ts"]), delta=f(g["delta"]))
+    gains = NCLPTCGains(ppf=ctx.ppf, smc=smc, Tc=f(g["Tc"]), eta=f(g["eta"]), Gamma_s=f(g["Gamma_s"]),
+                        Lambda=ctx.Lambda, k0=f(damping_floor(g["k0"], g["k0_dt_max"], ctx.dt, ctx.n)),
+                        K_r=f(g["K_r"]), delta_r=f(g["delta_r"]), kappa_cap=f(g["kappa_cap"]), tau_max=ctx.tau_max,
+                        theta_hat0=ctx.theta_hat0, learn=learning_gains(ctx),
+                        recovery_fraction=f(ctx.cfg["ppf"]["recovery_fraction"]))
+    lc = ctx.cfg["learning"]
+    ctrl = NCLPTC(ctx.arm, ctx.dt, switch=g["switch"], learning_step=lc["step"], learn=lc["learn"],
+                  monitor=lc["monitor"], recovery=ctx.cfg["ppf"]["recovery"], **window_options(ctx))
+    return ctrl, gains
+
+
+def _bound(k, lam, mu):
+    iota = lam / (1.0 + mu)
+    den = k * (iota - 1.0)
+    return (1.0 / den if den > 0 else math.inf) + math.exp(lam / (2 * math.e)) / k, iota
+
+
+def check(cfg, g):
+    """The predefined-time constraints, iota = lam/(1+mu) > 1 and omega >= its bound, per joint."""
+    for i in range(cfg["n"]):
+        bound, iota = _bound(g["k"][i], g["lam"][i], g["mu"][i])
+        if not iota > 1.0:
+            raise ConfigError(f"nclptc.lam[{i}]", f"must satisfy lam > 1 + mu = {1 + g['mu'][i]:g} (iota = lam/(1+mu) > 1); got {g['lam'][i]:g}")
+        if not math.isfinite(g["omega_factor"] * bound):
+            raise ConfigError(f"nclptc.k[{i}]", f"omega's bound 1/(k(iota-1)) + e^(lam/2e)/k is not finite "
+                              f"(k = {g['k'][i]:g}, iota - 1 = {iota - 1:g})")
+        if g["omega"][i] != 0.0 and g["omega"][i] < bound:
+            raise ConfigError(f"nclptc.omega[{i}]", f"must be >= 1/(k(iota-1)) + e^(lam/2e)/k = {bound:.6g} (or 0 for omega_factor x bound); got {g['omega'][i]:g}")
+
+
+def warn(cfg, g):
+    """Values that are allowed but have no effect (one line each, `FIELD: why`)."""
+    out = []
+    raw = (cfg.get("_raw") or {}).get("nclptc", {})
+    auto = [i for i in range(cfg["n"]) if g["omega"][i] == 0.0]
+    if auto:
+        out.append(f"nclptc.k: no effect on joint(s) {auto}, where nclptc.omega = 0 (automatic omega = "
+                   f"omega_factor x (1/(k(iota-1)) + e^(lam/2e)/k)): the gain omega k / Ts of phi (eq. 28) "
+                   f"is then omega_factor x (1/(iota-1) + e^(lam/2e)) / Ts whatever k is; give nclptc.omega "
+                   f"to make k count")
+    k0 = np.asarray(g["k0"], float)
+    dt = cfg["run"]["dt"]
+    capped = [i for i in range(cfg["n"]) if k0[i] * dt > g["k0_dt_max"] * (1 + 1e-12)]
+    if capped:
+        out.append(f"nclptc.k0: capped at nclptc.k0_dt_max / run.dt = {g['k0_dt_max'] / dt:g} "
+                   f"1/s on joint(s) {capped} (k0 dt <= {g['k0_dt_max']:g}; the configured {k0.max():g} at "
+                   f"dt = {dt:g} s would be k0 dt = {k0.max() * dt:g})")
+    if not auto and "omega_factor" in raw:
+        out.append("nclptc.omega_factor: no effect, nclptc.omega is given for every joint "
+                   "(omega_factor scales the automatic omega only)")
+    return out
+
+
+def time_bound(cfg):
+    """NCLPTC's predefined-time bound T_f <= T_s + T_c + T_e on the identification (and hence
+    convergence) time, with learning.freeze = 'fixed'. None with freeze = 'best': the window
+    is then the best-excited one seen so far, taken at a data-dependent time (any block end,
+    also after the configured T_e), so T_s + T_c + T_e is not a bound."""
+    if cfg["learning"]["freeze"] != "fixed":
+        return None
+    g = cfg["nclptc"]
+    return float(np.max(g["Ts"])) + float(g["Tc"]) + float(cfg["learning"]["T_e"])
+
+
+def softplus_inv(y):
+    y = np.asarray(y, dtype=np.float64)
+    return np.where(y > 30, y, np.log(np.expm1(np.maximum(y, 1e-12))))
+
+
+class PredefinedTimeTuning:
+    """NCLPTC's tuning map (docs/method.md §13): unconstrained u -> gains that satisfy the
+    predefined-time constraints *by construction* at every iterate:
+
+        k     = k_min + softplus(u_k)
+        mu    = mu_min + softplus(u_mu)
+        lam   = (1 + mu) (1 + iota_margin_min + softplus(u_l))  ->  iota = lam/(1+mu) > 1
+        omega = bound(k, lam, mu) + softplus(u_w)               ->  omega >= 1/(k(iota-1)) + e^{lam/2e}/k
+        Tc    = Tc_floor + softplus(u_tc)                       ->  Tc >= user floor
+        Gamma = Gamma_0 exp(u_g)  (a multiplier of the configured per-parameter Gamma)
+
+    spec: the tuner's TuneSpec (k_min, mu_min, iota_margin_min, Tc_floor, per_joint: k, mu,
+    lam, omega one per joint, else one shared scalar each)."""
+
+    names = ("k", "mu", "lam", "omega", "Tc", "Gamma")
+
+    def init_u(self, gains, spec):
+        smc = gains.smc
+        red = (lambda x: np.asarray(x, np.float64)) if spec.per_joint else (lambda x: float(np.mean(x)))
+        k, mu, lam, om = red(smc.k), red(smc.mu), red(smc.lam), red(smc.omega)
+        iota = lam / (1 + mu)
+        bound = np.asarray(omega_bound(k, lam, mu), np.float64)
+        inv = lambda y: softplus_inv(np.maximum(y, 1e-6))
+        out = {"k": inv(k - spec.k_min), "mu": inv(mu - spec.mu_min), "lam": inv(iota - 1 - spec.iota_margin_min),
+               "omega": inv(om - bound)}
+        out = {key: (v.tolist() if spec.per_joint else float(v)) for key, v in out.items()}
+        out["Tc"] = float(softplus_inv(max(float(gains.Tc) - spec.Tc_floor, 1e-6)))
+        out["Gamma"] = 0.0
+        return out
+
+    def constrained(self, u, spec):
+        sp = jax.nn.softplus
+        k = spec.k_min + sp(u["k"])
+        mu = spec.mu_min + sp(u["mu"])
+        lam = (1.0 + mu) * (1.0 + spec.iota_margin_min + sp(u["lam"]))
+        omega = omega_bound(k, lam, mu) + sp(u["omega"])
+        Tc = spec.Tc_floor + sp(u["Tc"])
+        return dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=jnp.exp(u["Gamma"]))
+
+    def apply(self, gains, u, spec):
+        c = self.constrained(u, spec)
+        dt = gains.smc.k.dtype
+        full = lambda v: jnp.broadcast_to(jnp.asarray(v, dt), gains.smc.k.shape)  # scalar or (n,)
+        smc = gains.smc._replace(k=full(c["k"]), mu=full(c["mu"]), lam=full(c["lam"]), omega=full(c["omega"]))
+        learn = gains.learn._replace(Gamma=gains.learn.Gamma * c["Gamma"].astype(dt))
+        return gains._replace(smc=smc, Tc=c["Tc"].astype(dt), learn=learn)
+
+    def margins(self, u, spec):
+        """(omega_margin, iota_margin), the smallest over the joints."""
+        c = self.constrained(u, spec)
+        iota = c["lam"] / (1 + c["mu"])
+        om = c["omega"] - (1.0 / (c["k"] * (iota - 1.0)) + jnp.exp(c["lam"] / (2 * math.e)) / c["k"])
+        return float(jnp.min(om)), float(jnp.min(iota - 1.0))
+
+    def write_config(self, raw, values, name, section):
+        n = len(raw["ppf"]["chi0"])
+        per = lambda v: v if isinstance(v, list) else [v] * n
+        raw["nclptc"].update(k=per(values["k"]), mu=per(values["mu"]), lam=per(values["lam"]),
+                             omega=per(values["omega"]), Tc=values["Tc"])
+        raw["nclptc"].pop("omega_factor", None)
+        raw["learning"]["Gamma"] = float(raw["learning"]["Gamma"]) * values["Gamma"]
+        return raw
+
+
+ENTRY = registry.register(registry.ControllerEntry(
+    name="nclptc", summary="the paper's NCLPTC: PPF, NFPTSM, composite learning with interval excitation",
+    section=SECTION, build=build, tuning=PredefinedTimeTuning(), uses_learning=True, check=check,
+    warnings=warn, time_bound=time_bound))

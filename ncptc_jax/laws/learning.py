@@ -30,8 +30,7 @@ class LearningGains(NamedTuple):
     Gamma: (m,) adaptation gains (diagonal Gamma);  a: scalar filter constant [1/s];
     T_e: scalar freeze time [s] (freeze='fixed');  sigma: scalar IE level (normalised);
     theta_scale: (m,) nominal magnitudes used for normalisation;  lower, upper: (m,)
-    projection box;  Tc, eta: predefined-time constants of the epsilon term;
-    v_floor: floor of V_eps inside its powers;  eps_gain: multiplier c_eps of the eps term
+    projection box;  v_floor: floor of V_eps inside its powers;  eps_gain: multiplier c_eps of the eps term
     (1 = the paper's law; a named departure when larger, see composite_update).
     """
 
@@ -42,8 +41,6 @@ class LearningGains(NamedTuple):
     theta_scale: jax.Array
     lower: jax.Array
     upper: jax.Array
-    Tc: jax.Array
-    eta: jax.Array
     v_floor: jax.Array
     eps_gain: jax.Array
 
@@ -156,17 +153,37 @@ def excitation_init(m, K, dtype):
     z = jnp.zeros((m, m), dtype)
     zm = jnp.zeros((m,), dtype)
     return ExcitationState(
-        jnp.zeros((K, m, m), dtype), jnp.zeros((K, m), dtype), z, zm, z, zm, jnp.int32(0), jnp.int32(0),
-        z, zm, jnp.asarray(0.0, dtype), jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype),
-        jnp.eye(m, dtype=dtype), zm)
+        blocks_T=jnp.zeros((K, m, m), dtype), blocks_N=jnp.zeros((K, m), dtype), cur_T=z, cur_N=zm, sum_T=z, sum_N=zm,
+        idx=jnp.int32(0), count=jnp.int32(0), Theta_bar=z, N_bar=zm, lam_bar=jnp.asarray(0.0, dtype),
+        lam_win=jnp.asarray(0.0, dtype), ie_time=jnp.asarray(jnp.inf, dtype), U=jnp.eye(m, dtype=dtype), s=zm)
 
 
-def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi"):
-    """lambda_min(D Theta D), D = diag(theta_scale); no gradient flows through it.
-    eigh: 'jacobi' (default, fused, see linalg.eigvalsh_min) | 'lapack'."""
+IE_NORMS = ("trace", "scale")
+
+
+def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi", norm: str = "trace"):
+    """The excitation level the IE test compares with sigma (docs/method.md §12.13); no
+    gradient flows through it. With D = diag(theta_scale) (the nominal parameter scale),
+
+      norm='trace' (default): lambda_min(D Theta D) / (tr(D Theta D) / m), in [0, 1]:
+        the least excited direction's share of the mean excitation. Dimensionless and
+        independent of the window length, the torque units and the number of parameters,
+        so one sigma means the same on any arm (sigma = 0.06: the least excited
+        combination of relative parameter changes carries at least 6 % of the average);
+      norm='scale': lambda_min(D Theta D) [N^2 m^2 s], the earlier definition, whose size
+        depends on the arm, the window and the torques.
+
+    eigh: 'jacobi' (fused, see linalg.eigvalsh_min) | 'lapack'."""
+    if norm not in IE_NORMS:
+        raise ValueError(f"norm must be one of {IE_NORMS}, got {norm!r}")
     Tn = theta_scale[:, None] * Theta * theta_scale[None, :]
     Tn = 0.5 * (Tn + Tn.T)
-    return jax.lax.stop_gradient(linalg.eigvalsh_min(Tn, eigh))
+    lam = linalg.eigvalsh_min(Tn, eigh)
+    if norm == "trace":
+        mean = jnp.trace(Tn) / Tn.shape[0]
+        ok = mean > 0
+        lam = jnp.where(ok, lam / jnp.where(ok, mean, 1.0), 0.0)
+    return jax.lax.stop_gradient(lam)
 
 
 def window(ex: ExcitationState):
@@ -184,7 +201,7 @@ def scaled_data_matrix(Gamma, Theta_bar):
 
 def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, block_steps: int,
                     freeze: str, monitor: bool = True, eigh: str = "auto", refresh: str = "step",
-                    step_eigh: str = "lapack") -> ExcitationState:
+                    step_eigh: str = "lapack", ie_norm: str = "trace") -> ExcitationState:
     """Accumulate the window, then freeze per eq. (25) ('fixed': Theta_bar = Theta(t) for
     t < T_e) or by data ('best': keep the window with the largest lambda_min so far).
 
@@ -215,7 +232,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     # the learning step's LAPACK call, which depends on the cond's outputs (two concurrent
     # LAPACK eigensolves deadlocked jaxlib 0.10.2's CPU runtime, linalg.eigvalsh_min)
     mon = ("jacobi" if Wf.shape[-1] <= 16 else "lapack") if eigh == "auto" else eigh
-    lam = lambda M: lambda_min_normalised(M, g.theta_scale, mon)
+    lam = lambda M: lambda_min_normalised(M, g.theta_scale, mon, ie_norm)
     if freeze not in ("fixed", "best"):
         raise ValueError(f"freeze must be 'fixed' or 'best', got {freeze!r}")
     if refresh not in ("step", "block"):
@@ -257,7 +274,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
         # deadlocked jaxlib 0.10.2's CPU runtime (see linalg.eigvalsh_min).
         win_T, win_N = full_T, full_N
         if monitor or freeze == "best":
-            lam_win = lambda_min_normalised(win_T, g.theta_scale, step_eigh)
+            lam_win = lambda_min_normalised(win_T, g.theta_scale, step_eigh, ie_norm)
         else:
             lam_win = ex.lam_win
         take = (t < g.T_e) if freeze == "fixed" else (lam_win > ex.lam_bar)
@@ -281,14 +298,18 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
         wrap, at_block_end, within_block)
     count = jnp.where(wrap, 0, count)
     ie_time = jnp.where((lam_bar >= g.sigma) & jnp.isinf(ex.ie_time), t, ex.ie_time)
-    return ExcitationState(bT, bN, cur_T, cur_N, sum_T, sum_N, idx, count, Theta_bar, N_bar, lam_bar, lam_win,
-                           ie_time, U, s)
+    return ExcitationState(blocks_T=bT, blocks_N=bN, cur_T=cur_T, cur_N=cur_N, sum_T=sum_T, sum_N=sum_N, idx=idx,
+                           count=count, Theta_bar=Theta_bar, N_bar=N_bar, lam_bar=lam_bar, lam_win=lam_win,
+                           ie_time=ie_time, U=U, s=s)
 
 
-def epsilon_gain(g: LearningGains, eps):
-    """kappa_eps = pi/(2 eta Tc) ((1/2 eps^T Gamma^-1 eps)^{-eta/2} + (.)^{eta/2})."""
+def epsilon_gain(g: LearningGains, eps, Tc, eta):
+    """kappa_eps = pi/(2 eta Tc) ((1/2 eps^T Gamma^-1 eps)^{-eta/2} + (.)^{eta/2}).
+
+    Tc, eta: scalars, NCLPTC's predefined-time constants (NCLPTCGains.Tc, .eta: the same
+    numbers as in kappa(s) of the torque law, eq. 35; they have one home)."""
     V = 0.5 * jnp.sum(eps**2 / g.Gamma)
-    return predefined_time_gain(V, g.Tc, g.eta, g.v_floor)
+    return predefined_time_gain(V, Tc, eta, g.v_floor)
 
 
 def project(g: LearningGains, theta_hat):
@@ -384,12 +405,13 @@ def implicit_data_step(Gamma, Theta_bar, c, v1, n, quadratic=True, eigh="lapack"
 
 
 def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt, step: str = "implicit",
-                     eigh: str = "lapack", cache=None):
+                     eigh: str = "lapack", cache=None, *, Tc, eta):
     """One step of the composite learning law (27), corrected sign (docs/method.md §9):
 
     theta_hat' = Gamma [ c_eps kappa_eps Theta_bar^T Gamma eps - Y^T sigma ],  eps = N_bar - Theta_bar theta_hat,
 
-    with c_eps = g.eps_gain (1 in the paper).
+    with c_eps = g.eps_gain (1 in the paper) and kappa_eps of `epsilon_gain` with the
+    predefined-time constants Tc, eta (keyword-only scalars: NCLPTCGains.Tc, .eta).
 
     step='explicit': forward Euler of the law as printed.
     step='implicit': backward Euler in the eps term (departure, docs/method.md §12.10):
@@ -407,7 +429,7 @@ def composite_update(g: LearningGains, theta_hat, Theta_bar, N_bar, Y, sigma, dt
     Returns (theta_hat+ (m,), eps (m,)).
     """
     eps = N_bar - Theta_bar @ theta_hat
-    kap = g.eps_gain * epsilon_gain(g, eps)
+    kap = g.eps_gain * epsilon_gain(g, eps, Tc, eta)
     G = g.Gamma
     track = Y.T @ sigma
     if step == "explicit":

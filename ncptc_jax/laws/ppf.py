@@ -15,7 +15,8 @@ class PPFParams(NamedTuple):
     """Parameters of the performance function, each (n,) (traced leaves).
 
     chi0: chi(0) > chi_inf;  chi_inf: steady band > 0;  l: rate > 1;  T: settling time > 0;
-    vartheta: overshoot fraction in (0, 1) (eq. 9).
+    vartheta: overshoot fraction in (0, 1) (eq. 9);  t0: the time origin of the function
+    (0: the paper's; the recovery policy `reinit` restarts it, see `reinit_outside`).
     """
 
     chi0: jax.Array
@@ -23,15 +24,17 @@ class PPFParams(NamedTuple):
     l: jax.Array
     T: jax.Array
     vartheta: jax.Array
+    t0: jax.Array = 0.0
 
 
 def chi(p: PPFParams, t):
-    """PPF chi(t) and its derivative, eq. (3). t: scalar. Returns (chi, chi_dot), each (n,).
+    """PPF chi(t) and its derivative, eq. (3), in the time t - p.t0 since the function's
+    origin. t: scalar. Returns (chi, chi_dot), each (n,).
 
     Evaluated in log space: exp(varpi) and (T - t)**-2 are combined inside one exp, so no
     inf*0 appears near t = T; for t >= T, chi = chi_inf and chi_dot = 0 exactly.
     """
-    t = jnp.asarray(t, dtype=p.T.dtype)
+    t = jnp.asarray(t, dtype=p.T.dtype) - p.t0  # time since the function's origin
     before = t < p.T
     gap = jnp.where(before, p.T - t, 1.0)  # double-where: never divide by 0
     varpi = -p.l * p.T * t / gap
@@ -117,3 +120,31 @@ def transform(p: PPFParams, d_lo, d_hi, t, e, clamp_frac=1e-6):
     margin = jnp.where(finite, jnp.minimum(rho - d_lo, d_hi - rho), -jnp.inf)
     inside = finite & (rho > d_lo) & (rho < d_hi)
     return Transformed(zeta, alpha, beta, rho, margin, c, inside)
+
+
+# ----------------------------------------------------------------------------- recovery
+RECOVERY = ("reinit", "none")
+
+
+def reinit_outside(p: PPFParams, d_lo, d_hi, t, e, fraction, guard=1e-3):
+    """The recovery policy 'reinit' (docs/method.md §12.12): a joint whose error has left its
+    bounds (or come within guard x (d_hi - d_lo) of them, where the clamped transform leaves
+    almost no position feedback) gets a new performance function from the current time:
+
+        t0 <- t,   chi0 <- max(|e| / (fraction * side), chi_inf),   side = d_hi if e >= 0 else -d_lo,
+
+    so the error starts at `fraction` of the new bound on its side; the bounds' orientation
+    (d_lo, d_hi) and chi_inf, l, T are kept, so after the predefined time T the new function
+    is the configured steady band again. p: PPFParams in use (its chi0, t0 per joint);
+    t: scalar; e: (n,). Returns (PPFParams with the new chi0, t0; reset (n,) bool). A
+    non-finite error never resets (the non-finite guards handle it)."""
+    c, _ = chi(p, t)
+    rho = e / c
+    width = d_hi - d_lo
+    inside = (rho > d_lo + guard * width) & (rho < d_hi - guard * width)
+    finite = jnp.isfinite(e)
+    reset = finite & ~inside
+    side = jnp.where(e >= 0, d_hi, -d_lo)
+    chi0 = jnp.maximum(jnp.abs(jnp.where(finite, e, 0.0)) / (fraction * side), p.chi_inf)
+    t = jnp.asarray(t, p.chi0.dtype)
+    return p._replace(chi0=jnp.where(reset, chi0, p.chi0), t0=jnp.where(reset, t, p.t0 + jnp.zeros_like(p.chi0))), reset

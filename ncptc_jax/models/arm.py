@@ -91,6 +91,18 @@ class MJCFArm:
     qpos0: np.ndarray
     tree: spatial.Tree
 
+    # Compared and hashed by content, so that two loads of the same model are one static
+    # structure and share one compiled executable (jit's static arguments, lru caches):
+    # everything else is derived from the MJCF text and the chosen base columns.
+    def _key(self):
+        return (self.xml, self.name, tuple(int(i) for i in self.base_idx), self.base_map.tobytes())
+
+    def __eq__(self, other):
+        return isinstance(other, MJCFArm) and (self is other or self._key() == other._key())
+
+    def __hash__(self):
+        return hash(self._key())
+
     @property
     def m(self) -> int:
         return int(len(self.base_idx))
@@ -356,16 +368,20 @@ def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class ArmModel:
-    """An MJCF arm in identification terms (what `arm_from_mjcf` returns).
+    """An MJCF arm in identification terms (what `arm_from_mjcf` returns). Every name says
+    which parameter set it is about: *full* (10 per body + armature and damping per dof) or
+    *base* (the identifiable combinations the controllers estimate).
 
-    n: dofs;  m: all parameters (10 per body + armature and damping per dof);  r: base
-    (identifiable) parameters;  theta (m,): the true parameters read from the model;
-    theta_base (r,) = base_map (r, m) @ theta;  param_names (m,);  base_names (r,);
-    regressor(q, qd, v, a) -> (n, m) with regressor @ theta = H a + C(q, qd) v + D qd + g
-    (MuJoCo's conventions: with v = qd it is mj_inverse's qfrc_inverse);
-    base_regressor(q, qd, v, a) -> (n, r) with base_regressor @ theta_base the same torque;
-    mass_matrix(q) (n, n), bias(q, qd) (n,) at the true parameters;  controller_arm: the
-    object the controllers take (their `regressor` is the base regressor).
+    n: dofs;  m_full: number of full parameters;  r: number of base parameters;
+    theta_full (m_full,): the true full parameters read from the model;  theta_base (r,) =
+    base_map (r, m_full) @ theta_full;  full_names (m_full,);  base_names (r,);
+    full_regressor(q, qd, v, a) -> (n, m_full) with full_regressor @ theta_full = H a +
+    C(q, qd) v + D qd + g (MuJoCo's conventions: with v = qd it is mj_inverse's
+    qfrc_inverse);  base_regressor(q, qd, v, a) -> (n, r), base_regressor @ theta_base the
+    same torque;  mass_matrix(q) (n, n), bias(q, qd) (n,) at the true parameters;
+    controller_arm: the object the controllers take (its `m` is r and its `regressor` the
+    base regressor: the controller protocol's m is always the number of estimated
+    parameters).
     """
 
     controller_arm: MJCFArm
@@ -375,7 +391,7 @@ class ArmModel:
         return self.controller_arm.n
 
     @property
-    def m(self) -> int:
+    def m_full(self) -> int:
         return self.controller_arm.m_full
 
     @property
@@ -383,7 +399,7 @@ class ArmModel:
         return self.controller_arm.m
 
     @property
-    def theta(self) -> np.ndarray:
+    def theta_full(self) -> np.ndarray:
         return self.controller_arm.theta_full
 
     @property
@@ -395,14 +411,14 @@ class ArmModel:
         return self.controller_arm.base_map
 
     @property
-    def param_names(self) -> tuple:
+    def full_names(self) -> tuple:
         return self.controller_arm.param_names_full
 
     @property
     def base_names(self) -> tuple:
         return self.controller_arm.param_names
 
-    def regressor(self, q, qd, v, a):
+    def full_regressor(self, q, qd, v, a):
         return self.controller_arm.full_regressor(q, qd, v, a)
 
     def base_regressor(self, q, qd, v, a):

@@ -33,4 +33,6 @@ def mjx_plant(arm, cfg, phys, dtype):
     m = mj_model_for(cfg, phys, arm)
     mx = mjx.put_model(m, impl="jax")
     d = mjx.make_data(mx)
-    return plants.MJXPlant(template=d, dtype=dtype, model=mx), plants.mjx_params(mx)
+    xml = two_link.mjcf(phys) if cfg["arm"]["kind"] == "two_link" else arm.xml
+    key = ("mjx", xml, float(m.opt.timestep), int(m.opt.integrator), int(m.opt.disableflags))
+    return plants.MJXPlant(template=d, dtype=dtype, model=mx, key=key), plants.mjx_params(mx)

@@ -84,6 +84,19 @@ class MJXPlant:
     dtype: Any = None  # the controller's dtype; observations are cast to it
     model: Any = None  # the mjx.Model
     name: str = "mjx"
+    # what the model and template were made from (mjcf.mjx_plant: the MJCF text, timestep,
+    # integrator, disabled constraints); plants with the same key are equal and hash alike,
+    # so equal scenarios share one compiled executable. Empty: compared by identity.
+    key: tuple = ()
+
+    def __eq__(self, other):
+        if self is other:
+            return True
+        return (isinstance(other, MJXPlant) and bool(self.key) and self.key == other.key
+                and self.dtype == other.dtype and self.name == other.name)
+
+    def __hash__(self):
+        return hash((self.key, self.dtype, self.name)) if self.key else id(self)
 
     def init(self, params, q0, qd0):
         d = self.template.replace(qpos=q0.astype(self.template.qpos.dtype),

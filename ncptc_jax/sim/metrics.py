@@ -80,8 +80,17 @@ def param_relative_errors(theta_hat, theta):
     return np.where(np.isfinite(rel), rel, np.inf)
 
 
+def _reentry(m, dt):
+    left = int(m.violations) > 0
+    last = float(getattr(m, "last_violation", -math.inf))
+    back = left and bool(getattr(m, "inside_now", True))
+    return {"ppb_last_violation": last if left and math.isfinite(last) else None,
+            "ppb_reentered": back if left else None,
+            "ppb_reentry_time": (last + (dt or 0.0)) if back and math.isfinite(last) else None}
+
+
 def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, param_names=None,
-            theta_after=None, payload_time=math.inf):
+            theta_after=None, payload_time=math.inf, dt=None):
     """metrics.json content. traj: a Trajectory of numpy arrays (single run); horizon:
     steps * dt [s] (the streaming integrals cover every step, whatever was recorded);
     Tf_bound: NCLPTC's T_s + T_c + T_e, or None where there is no such bound (build.build);
@@ -91,6 +100,13 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, pa
 
     payload_change_time: payload_time if the parameters change within the horizon (at a
     control step t < horizon), else None.
+
+    Bounds (every step, against the configured bounds whatever the recovery policy):
+    ppb_violations, ppb_first_violation, ppb_min_margin; ppb_last_violation: the time of
+    the last step outside (None if none); ppb_reentered: True if the error left the bounds
+    and was inside again at the last step (None if it never left); ppb_reentry_time: the
+    time from which it stays inside to the end, the last violation + dt (None if it never
+    left or is outside at the end).
 
     A run diverged when any step had a non-finite q, qd or tau: `diverged` is then true and
     `divergence_time` the time of the first such step (else null); every value that is not
@@ -122,6 +138,7 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, pa
         "ppb_violations": int(m.violations),
         "ppb_first_violation": _finite_or_none(m.first_violation),
         "ppb_min_margin": float(m.min_margin) if math.isfinite(float(m.min_margin)) else None,
+        **_reentry(m, dt),
         "settle_time": settle_time(t, e, np.asarray(d_lo) * chi_inf, np.asarray(d_hi) * chi_inf),
         "rmse": _finite_list(np.sqrt(np.asarray(m.ise) / horizon)),
         "iae": _finite_list(m.iae),

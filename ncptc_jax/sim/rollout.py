@@ -90,6 +90,8 @@ class Metrics(NamedTuple):
     ie_time: jax.Array  # first IE time (inf if never)
     nonfinite: jax.Array  # int32 steps with a non-finite value
     first_nonfinite: jax.Array  # time of the first step with a non-finite q, qd or tau (inf if none)
+    last_violation: jax.Array  # time of the last violating step (-inf if none): re-entry after it
+    inside_now: jax.Array  # bool: the latest step was inside the bounds (and finite)
 
 
 class Trajectory(NamedTuple):
@@ -98,12 +100,15 @@ class Trajectory(NamedTuple):
     theta_hat_final: jax.Array
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@dataclasses.dataclass(frozen=True)
 class Scenario:
     """Static structure of a rollout.
 
     steps: total control steps; record_every: keep one sample every this many steps
     (steps must be a multiple); delay: control-loop delay in whole steps (static).
+    Compared and hashed by content (plant, controller and arm are too), so two builds of
+    the same structure share one compiled executable (`make_rollout`'s cache, jit's
+    static arguments); the numbers of a run are never part of it (RolloutParams).
     """
 
     plant: Any
@@ -154,14 +159,18 @@ def update_metrics(ppf, m: Metrics, d_lo, d_hi, t, k, q, qd, q_d, tau_app, tau_p
         ie_time=ie_time,
         nonfinite=m.nonfinite + (~finite).astype(jnp.int32),
         first_nonfinite=jnp.where(~finite & jnp.isinf(m.first_nonfinite), t, m.first_nonfinite),
+        last_violation=jnp.where(bad | ~finite, t, m.last_violation),
+        inside_now=~(bad | ~finite),
     )
     return met, tr, tau_safe
 
 
 def init_metrics(n, dtype) -> Metrics:
     z = jnp.zeros((n,), dtype)
-    return Metrics(jnp.int32(0), jnp.asarray(jnp.inf, dtype), jnp.asarray(jnp.inf, dtype), z, z, z, z, z,
-                   jnp.asarray(jnp.inf, dtype), jnp.int32(0), jnp.asarray(jnp.inf, dtype))
+    inf = jnp.asarray(jnp.inf, dtype)
+    return Metrics(violations=jnp.int32(0), first_violation=inf, min_margin=inf, ise=z, iae=z, effort=z, tau_peak=z,
+                   tau_tv=z, ie_time=inf, nonfinite=jnp.int32(0), first_nonfinite=inf, last_violation=-inf,
+                   inside_now=jnp.asarray(True))
 
 
 def _step(scn: Scenario, p: RolloutParams, c: _Carry):
@@ -185,12 +194,13 @@ def _step(scn: Scenario, p: RolloutParams, c: _Carry):
     q_d, qd_d, _ = references.derivatives(p.ref, c.t)
     met, tr, tau_safe = update_metrics(p.ppf, c.met, c.d_lo, c.d_hi, c.t, c.k, q, qd, q_d, tau_app, c.tau_prev,
                                        info.ie_time, dt)
-    rec = Record(c.t, q, qd, q_d, qd_d, tau_app, info.theta_hat, c.d_lo * tr.chi, c.d_hi * tr.chi,
-                 info.lambda_min)
+    rec = Record(t=c.t, q=q, qd=qd, q_d=q_d, qd_d=qd_d, tau=tau_app, theta_hat=info.theta_hat,
+                 lower=c.d_lo * tr.chi, upper=c.d_hi * tr.chi, lambda_min=info.lambda_min)
     # the clock from the integer step counter (an accumulated t + dt drifts in float32:
     # 1.3 ms behind after 7 s)
     t_next = (c.k + 1).astype(c.t.dtype) * jnp.asarray(dt, c.t.dtype)
-    new = _Carry(t_next, c.k + 1, new_plant, ctrl_state, c.d_lo, c.d_hi, tau_safe, delay_buf, key, met)
+    new = _Carry(t=t_next, k=c.k + 1, plant=new_plant, ctrl=ctrl_state, d_lo=c.d_lo, d_hi=c.d_hi, tau_prev=tau_safe,
+                 delay_buf=delay_buf, key=key, met=met)
     return new, rec
 
 
@@ -203,9 +213,9 @@ def init_carry(scn: Scenario, p: RolloutParams) -> _Carry:
     z = jnp.zeros((n,), dtype)
     met = init_metrics(n, dtype)
     return _Carry(
-        t0, jnp.int32(0), scn.plant.init(p.plant_params, p.q0, p.qd0),
-        scn.controller.init(p.gains, t0, p.q0, p.qd0, p.ref), d_lo, d_hi, z,
-        jnp.zeros((max(scn.delay, 1), n), dtype), p.key, met)
+        t=t0, k=jnp.int32(0), plant=scn.plant.init(p.plant_params, p.q0, p.qd0),
+        ctrl=scn.controller.init(p.gains, t0, p.q0, p.qd0, p.ref), d_lo=d_lo, d_hi=d_hi, tau_prev=z,
+        delay_buf=jnp.zeros((max(scn.delay, 1), n), dtype), key=p.key, met=met)
 
 
 def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1) -> Trajectory:

@@ -78,19 +78,7 @@ def tuned_config(raw, u, spec, name="nclptc"):
     if np.all(np.isfinite(lim)):  # the tuned gains were found under this torque limit: keep it
         old = np.asarray(raw["controller"].get("tau_max", np.inf), np.float64)
         raw["controller"]["tau_max"] = np.broadcast_to(np.minimum(lim, old), (len(raw["initial"]["e0"]),)).tolist()
-    if name != "nclptc":
-        sec = raw.setdefault(name, {})
-        defaults = config.SCHEMA[name]
-        for k, mult in c.items():
-            v = sec.get(k, defaults[k][1])
-            sec[k] = [float(x) * mult for x in v] if isinstance(v, (list, tuple)) else float(v) * mult
-        raw.pop("tuning", None)
-        return raw
-    n = len(raw["ppf"]["chi0"])
-    per = lambda v: v if isinstance(v, list) else [v] * n
-    raw["nclptc"].update(k=per(c["k"]), mu=per(c["mu"]), lam=per(c["lam"]), omega=per(c["omega"]), Tc=c["Tc"])
-    raw["nclptc"].pop("omega_factor", None)
-    raw["learning"]["Gamma"] = float(raw["learning"]["Gamma"]) * c["Gamma"]
+    tuner.tuning_map(name).write_config(raw, c, name, config.SCHEMA[name])
     raw.pop("tuning", None)
     return raw
 

@@ -12,10 +12,12 @@ constraints *by construction* at every iterate. NCLPTC (the predefined-time cons
     Tc    = Tc_floor + softplus(u_tc)                           ->  Tc >= user floor
     Gamma = Gamma_0 exp(u_g)  (a multiplier of the configured per-parameter Gamma)
 
-Baselines (`BASELINE_GAINS`): each positive gain g of the table is g_0 exp(u_g), a
-multiplier of the configured value (all joints together), so positivity holds exactly and
-u = 0 is the configured controller; exponents, boundary layers and shape parameters (p, r,
-delta, sigma) are not tuned.
+Each controller's map is its registry entry's `tuning` (controllers/registry.py: the
+baselines' `MultiplierTuning`, NCLPTC's `PredefinedTimeTuning` in controllers/nclptc.py).
+Baselines: each positive gain g of the table is g_0 exp(u_g), a multiplier of the
+configured value (all joints together), so positivity holds exactly and u = 0 is the
+configured controller; exponents, boundary layers and shape parameters (p, r, delta,
+sigma) are not tuned.
 
 The cost is the batch mean of weighted streaming metrics of each rollout (ISE, effort,
 total variation of tau, a barrier on the performance-bound margin); torques are limited
@@ -48,7 +50,8 @@ import numpy as np
 
 from ncptc_jax.models import plants
 from ncptc_jax.sim import rollout
-from ncptc_jax.laws.sliding import omega_bound
+from ncptc_jax.controllers import registry
+from ncptc_jax.controllers.nclptc import softplus_inv  # noqa: F401  (re-exported)
 
 
 class TuneSpec(NamedTuple):
@@ -64,90 +67,39 @@ class TuneSpec(NamedTuple):
     per_joint: bool = False  # NCLPTC: k, mu, lam, omega one per joint (else one shared scalar each)
 
 
-def softplus_inv(y):
-    y = np.asarray(y, dtype=np.float64)
-    return np.where(y > 30, y, np.log(np.expm1(np.maximum(y, 1e-12))))
-
-
-# controller -> its tuned positive gains: each name is a field of the controller's gains
-# NamedTuple ("Gamma": the adaptation gain gains.learn.Gamma) and the key of its config table
-BASELINE_GAINS = {
-    "ftsmc": ("k", "Ka", "Kb", "Kc"),
-    "ftsmppc": ("k", "K0", "K1", "K2"),
-    "gclftc": ("Ka", "Kb", "k1", "k2"),
-    "slotine_li": ("Lambda_e", "KD", "Gamma"),
-    "composite_learning": ("Lambda_e", "KD", "Gamma"),
-}
+def tuning_map(name: str):
+    """The tuning map of controller `name`, from its registry entry (init_u, constrained,
+    apply, margins, write_config; registry.MultiplierTuning or NCLPTC's
+    PredefinedTimeTuning)."""
+    return registry.get(name).tuning
 
 
 def tunable(name: str) -> tuple:
     """The names of u for controller `name`."""
-    if name == "nclptc":
-        return ("k", "mu", "lam", "omega", "Tc", "Gamma")
-    return BASELINE_GAINS[name]
+    return tuple(tuning_map(name).names)
 
 
 def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
     """Unconstrained variables reproducing the given gains (joint-averaged scalars for
     NCLPTC; zeros, i.e. multipliers of 1, for a baseline)."""
-    if name != "nclptc":
-        return {k: 0.0 for k in BASELINE_GAINS[name]}
-    smc = gains.smc
-    red = (lambda x: np.asarray(x, np.float64)) if spec.per_joint else (lambda x: float(np.mean(x)))
-    k, mu, lam, om = red(smc.k), red(smc.mu), red(smc.lam), red(smc.omega)
-    iota = lam / (1 + mu)
-    bound = np.asarray(omega_bound(k, lam, mu), np.float64)
-    inv = lambda y: softplus_inv(np.maximum(y, 1e-6))
-    out = {"k": inv(k - spec.k_min), "mu": inv(mu - spec.mu_min), "lam": inv(iota - 1 - spec.iota_margin_min),
-           "omega": inv(om - bound)}
-    out = {key: (v.tolist() if spec.per_joint else float(v)) for key, v in out.items()}
-    out["Tc"] = float(softplus_inv(max(float(gains.Tc) - spec.Tc_floor, 1e-6)))
-    out["Gamma"] = 0.0
-    return out
+    return tuning_map(name).init_u(gains, spec)
 
 
 def constrained(u, spec: TuneSpec, name: str = "nclptc"):
-    """Scalars from u, constraints exact: NCLPTC's (k, mu, lam, omega, Tc, Gamma multiplier),
-    or a baseline's multipliers exp(u_g) > 0."""
-    if name != "nclptc":
-        return {k: jnp.exp(u[k]) for k in BASELINE_GAINS[name]}
-    sp = jax.nn.softplus
-    k = spec.k_min + sp(u["k"])
-    mu = spec.mu_min + sp(u["mu"])
-    lam = (1.0 + mu) * (1.0 + spec.iota_margin_min + sp(u["lam"]))
-    omega = omega_bound(k, lam, mu) + sp(u["omega"])
-    Tc = spec.Tc_floor + sp(u["Tc"])
-    return dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=jnp.exp(u["Gamma"]))
+    """The tuned values from u, constraints exact: NCLPTC's (k, mu, lam, omega, Tc, Gamma
+    multiplier), or a baseline's multipliers exp(u_g) > 0."""
+    return tuning_map(name).constrained(u, spec)
 
 
 def apply(gains, u, spec: TuneSpec, name: str = "nclptc"):
     """The controller's gains with u applied (traced: no recompilation per iterate)."""
-    c = constrained(u, spec, name)
-    if name != "nclptc":
-        for k, mult in c.items():
-            if k == "Gamma":
-                gains = gains._replace(learn=gains.learn._replace(
-                    Gamma=gains.learn.Gamma * mult.astype(gains.learn.Gamma.dtype)))
-            else:
-                old = getattr(gains, k)
-                gains = gains._replace(**{k: old * mult.astype(old.dtype)})
-        return gains
-    dt = gains.smc.k.dtype
-    full = lambda v: jnp.broadcast_to(jnp.asarray(v, dt), gains.smc.k.shape)  # scalar or (n,)
-    smc = gains.smc._replace(k=full(c["k"]), mu=full(c["mu"]), lam=full(c["lam"]), omega=full(c["omega"]))
-    learn = gains.learn._replace(Gamma=gains.learn.Gamma * c["Gamma"].astype(dt), Tc=c["Tc"].astype(dt))
-    return gains._replace(smc=smc, Tc=c["Tc"].astype(dt), learn=learn)
+    return tuning_map(name).apply(gains, u, spec)
 
 
 def margins(u, spec: TuneSpec, name: str = "nclptc"):
     """(omega_margin, iota_margin) as the tuning.json reports them, the smallest over the
-    joints with per-joint gains (None for a baseline, which has no predefined-time bound)."""
-    if name != "nclptc":
-        return None, None
-    c = constrained(u, spec)
-    iota = c["lam"] / (1 + c["mu"])
-    om = c["omega"] - (1.0 / (c["k"] * (iota - 1.0)) + jnp.exp(c["lam"] / (2 * math.e)) / c["k"])
-    return float(jnp.min(om)), float(jnp.min(iota - 1.0))
+    joints with per-joint gains (None for a controller without a predefined-time bound)."""
+    return tuning_map(name).margins(u, spec)
 
 
 def as_number(x):
