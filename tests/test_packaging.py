@@ -1,5 +1,6 @@
 """The wheel: only `ncptc_jax` as a top-level package, with the shipped MJCF models and
 configs inside it, so that an installed `ncptc` needs no checkout."""
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -9,8 +10,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_wheel_installs_only_ncptc_jax_with_its_data(tmp_path):
+    # built from a copy, so that the checkout gets no build/ folder
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__",
+                                                             "out", ".pytest_cache", ".hypothesis", ".whl", "notebooks"))
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
-                        str(tmp_path), str(ROOT)], capture_output=True, text=True, timeout=600)
+                        str(tmp_path), str(src)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     (whl,) = tmp_path.glob("ncptc_jax-*.whl")
     names = zipfile.ZipFile(whl).namelist()

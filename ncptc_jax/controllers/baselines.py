@@ -75,7 +75,18 @@ def _implicit_data_step(ctrl, Gamma, theta_b, exc, c, quadratic: bool):
 # ----------------------------------------------------------------------------- learning core
 @dataclasses.dataclass(frozen=True)
 class _CompositeData:
-    """Shared structure of the learning baselines: the excitation ring and the initial state."""
+    """Shared structure of the learning baselines: the excitation window's static options
+    (learning: t_d, blocks, freeze, eigh, refresh, ie_norm; base.window_options) and the
+    initial state."""
+
+    arm: Any
+    dt: float
+    t_d: float = 1.2
+    blocks: int = 12
+    freeze: str = "fixed"
+    eigh: str = "lapack"
+    refresh: str = "step"
+    ie_norm: str = "trace"
 
     @property
     def block_steps(self):
@@ -229,14 +240,6 @@ class GCLFTCGains(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class GCLFTC(_CompositeData):
-    arm: Any
-    dt: float
-    t_d: float = 1.2
-    blocks: int = 12
-    freeze: str = "fixed"
-    eigh: str = "lapack"
-    refresh: str = "step"
-    ie_norm: str = "trace"
     name: str = "gclftc"
     learns: bool = True
 
@@ -277,15 +280,7 @@ class SlotineLiGains(NamedTuple):
 class SlotineLi(_CompositeData):
     """Slotine-Li adaptive control; with composite=True, Pan & Yu's composite learning."""
 
-    arm: Any
-    dt: float
     composite: bool = False
-    t_d: float = 1.2
-    blocks: int = 12
-    freeze: str = "fixed"
-    eigh: str = "lapack"
-    refresh: str = "step"
-    ie_norm: str = "trace"
     name: str = "slotine_li"
     learns: bool = True
 

@@ -2,15 +2,10 @@
 every baseline.
 
 Decision variables u (unconstrained: a pytree of scalars, or of (n,) leaves for k, mu, lam,
-omega with TuneSpec.per_joint) map to gains that satisfy the
-constraints *by construction* at every iterate. NCLPTC (the predefined-time constraints):
-
-    k     = k_min + softplus(u_k)
-    mu    = mu_min + softplus(u_mu)
-    lam   = (1 + mu) (1 + iota_margin_min + softplus(u_l))      ->  iota = lam/(1+mu) > 1
-    omega = bound(k, lam, mu) + softplus(u_w)                   ->  omega >= 1/(k(iota-1)) + e^{lam/2e}/k
-    Tc    = Tc_floor + softplus(u_tc)                           ->  Tc >= user floor
-    Gamma = Gamma_0 exp(u_g)  (a multiplier of the configured per-parameter Gamma)
+omega with TuneSpec.per_joint) map to gains that satisfy the constraints *by construction*
+at every iterate: for NCLPTC the predefined-time constraints iota = lam/(1+mu) > 1 and
+omega >= 1/(k(iota-1)) + e^{lam/2e}/k, through softplus maps written out in
+`controllers/nclptc.py: PredefinedTimeTuning`.
 
 Each controller's map is its registry entry's `tuning` (controllers/registry.py: the
 baselines' `MultiplierTuning`, NCLPTC's `PredefinedTimeTuning` in controllers/nclptc.py).
