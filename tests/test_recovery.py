@@ -1,4 +1,4 @@
-"""Recovery after a bound is crossed (ppf.recovery, docs/method.md §12.12)."""
+"""Recovery after a bound is crossed (ppf.recovery, docs/method.md §12.21)."""
 import jax.numpy as jnp
 import numpy as np
 

@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-
 from ncptc_jax import controllers as _controllers  # registers the library's controllers
 from ncptc_jax.controllers import registry
 from ncptc_jax.controllers.registry import (GAIN, GAIN0, GAIN_MAX, INF, LAM_MAX, NONNEG, POS, REQUIRED, STIFF,  # noqa: F401
@@ -68,7 +67,7 @@ COMMON: dict[str, dict[str, tuple]] = {
         "l": ("vec_n", REQUIRED, _rng(1.0, INF, True)), "T": ("vec_n", REQUIRED, POS),
         "vartheta": ("vec_n", REQUIRED, UNIT_OPEN),
         # after an error leaves its bounds: "reinit" restarts the performance function of
-        # that joint from the current error (ppf.reinit_outside, docs/method.md §12.12);
+        # that joint from the current error (ppf.reinit_outside, docs/method.md §12.21);
         # "none" is the paper's (the clamped transform, no position feedback outside)
         "recovery": ("str", "reinit", ("reinit", "none")),
         "recovery_fraction": ("float", 0.5, UNIT_OPEN),  # where the error starts in the new bounds
@@ -127,7 +126,6 @@ COMMON: dict[str, dict[str, tuple]] = {
 # other number must be finite, and nan is never accepted.
 INF_OK = {"controller.tau_max", "tuning.tau_max", "faults.plant_tau_max", "faults.payload_time",
           "realtime.tau_max", "realtime.rate_max"}
-
 
 
 class _Schema(Mapping):

@@ -127,7 +127,7 @@ RECOVERY = ("reinit", "none")
 
 
 def reinit_outside(p: PPFParams, d_lo, d_hi, t, e, fraction, guard=1e-3):
-    """The recovery policy 'reinit' (docs/method.md §12.12): a joint whose error has left its
+    """The recovery policy 'reinit' (docs/method.md §12.21): a joint whose error has left its
     bounds (or come within guard x (d_hi - d_lo) of them, where the clamped transform leaves
     almost no position feedback) gets a new performance function from the current time:
 
