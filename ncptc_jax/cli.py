@@ -101,10 +101,7 @@ def cmd_compare(args):
     names = names or cfg["controller"]["compare"]
     warnings = _warn(cfg, names)
     results, runs = {}, {}
-    for name in names:
-        b, traj, wall = api.simulate(cfg, name)
-        met = api.run_metrics(cfg, b, traj)
-        met["wall_time_s"] = wall
+    for name, b, traj, met in api.compare_runs(cfg, names):
         results[name] = met
         runs[name] = api.trajectory_arrays(b, traj)
         div = f" DIVERGED at t={met['divergence_time']}" if met["diverged"] else ""

@@ -37,5 +37,5 @@ def stub_trajectory(t, theta_hat, n=2):
     rec = SimpleNamespace(t=np.asarray(t), q=z, q_d=z, theta_hat=np.asarray(theta_hat), lambda_min=np.zeros(T))
     met = SimpleNamespace(nonfinite=0, first_nonfinite=math.inf, violations=0, first_violation=math.inf,
                           min_margin=0.1, ise=np.zeros(n), iae=np.zeros(n), ie_time=0.2, tau_peak=np.zeros(n),
-                          tau_tv=np.zeros(n), effort=np.zeros(n))
+                          tau_tv=np.zeros(n), effort=np.zeros(n), last_violation=-math.inf, inside_now=True)
     return SimpleNamespace(record=rec, metrics=met)

@@ -62,7 +62,10 @@ def test_no_one_letter_module_aliases():
 def test_the_repository_stands_alone():
     """No tracked text file points outside the repository (the paper is cited by its full
     reference, the method by docs/method.md)."""
-    pat = re.compile(r"\.\./shared|shared/(paper|spec)|spec §")
+    # the working material the method was written from lived in a folder beside the
+    # repository; the pattern is assembled so that this file does not itself name it
+    folder = "sha" + "red"
+    pat = re.compile(r"\.\./" + folder + "|" + folder + r"/(paper|spec)|" + "spec" + " §")
     bad = []
     for path in ROOT.rglob("*"):
         if any(p in {".git", ".venv", "__pycache__", ".pytest_cache"} or p.endswith(".egg-info") for p in path.parts):

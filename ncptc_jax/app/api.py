@@ -25,15 +25,21 @@ def simulate(cfg, controller: str | None = None):
     return b, jax.tree_util.tree_map(np.asarray, traj), wall
 
 
+def compare_runs(cfg, controllers=None):
+    """One rollout of each controller (default controller.compare), one at a time: yields
+    (name, Built, trajectory as numpy, metrics with wall_time_s). `compare` and `ncptc
+    compare` both iterate it."""
+    for name in list(controllers or cfg["controller"]["compare"]):
+        b, traj, wall = simulate(cfg, name)
+        met = run_metrics(cfg, b, traj)
+        met["wall_time_s"] = wall
+        yield name, b, traj, met
+
+
 def compare(cfg, controllers=None) -> dict:
     """{controller: metrics} of one rollout of each controller (default controller.compare),
     as `ncptc compare` computes them (without writing files)."""
-    names = list(controllers or cfg["controller"]["compare"])
-    out = {}
-    for name in names:
-        b, traj, _ = simulate(cfg, name)
-        out[name] = run_metrics(cfg, b, traj)
-    return out
+    return {name: met for name, _, _, met in compare_runs(cfg, controllers)}
 
 
 def run_metrics(cfg, b, traj):

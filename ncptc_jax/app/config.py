@@ -19,6 +19,7 @@ from ncptc_jax.controllers import registry
 from ncptc_jax.controllers.registry import (GAIN, GAIN0, GAIN_MAX, INF, LAM_MAX, NONNEG, POS, REQUIRED, STIFF,  # noqa: F401
                                            STIFF_MAX, UNIT_OPEN, ConfigError, Field)
 from ncptc_jax.controllers.registry import rng as _rng
+from ncptc_jax.laws import learning, ppf
 
 # ----------------------------------------------------------------------------- schema
 # A field spec: (kind, default, constraint) or a registry.Field (the same three and a doc
@@ -69,7 +70,7 @@ COMMON: dict[str, dict[str, tuple]] = {
         # after an error leaves its bounds: "reinit" restarts the performance function of
         # that joint from the current error (ppf.reinit_outside, docs/method.md §12.21);
         # "none" is the paper's (the clamped transform, no position feedback outside)
-        "recovery": ("str", "reinit", ("reinit", "none")),
+        "recovery": ("str", "reinit", ppf.RECOVERY),
         "recovery_fraction": ("float", 0.5, UNIT_OPEN),  # where the error starts in the new bounds
     },
     "controller": {
@@ -94,7 +95,7 @@ COMMON: dict[str, dict[str, tuple]] = {
         # the IE test's excitation level (learning.lambda_min_normalised, docs/method.md §12.13):
         # "trace" lambda_min(D Theta D) / mean eigenvalue, in [0, 1], the same meaning on any
         # arm; "scale" lambda_min(D Theta D) (the earlier definition, arm-dependent units)
-        "ie_normalisation": ("str", "trace", ("trace", "scale")),
+        "ie_normalisation": ("str", "trace", learning.IE_NORMS),
     },
     "tuning": {
         "iters": ("int", 30, _rng(1, 100_000)), "batch": ("int", 8, _rng(1, 1 << 20)),

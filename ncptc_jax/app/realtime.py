@@ -254,8 +254,8 @@ def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us
     controller; apply tau (qfrc_applied); mj_step. Paced: each period starts at
     t0 + k dt on the wall clock (sleep, then a short spin for the last `spin_us`); a late
     step starts the next one at once. gc_off: Python's cyclic garbage collector is frozen
-    and paused for the loop (the usual practice in a Python real-time loop; measured on the
-    2-core CPU, unpaced 2-link: p99 342 -> 271 us, p999 611 -> 397 us) and restored after.
+    and paused for the loop and restored after (the usual practice in a Python real-time
+    loop: a collection inside a period is a latency spike).
     Returns the recorded arrays (dict of numpy)."""
     import gc
 

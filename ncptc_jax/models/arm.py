@@ -93,15 +93,17 @@ class MJCFArm:
 
     # Compared and hashed by content, so that two loads of the same model are one static
     # structure and share one compiled executable (jit's static arguments, lru caches):
-    # everything else is derived from the MJCF text and the chosen base columns.
+    # everything else (kinematics, base_map, theta) is derived from the MJCF text and the
+    # chosen base columns.
+    @functools.cached_property
     def _key(self):
-        return (self.xml, self.name, tuple(int(i) for i in self.base_idx), self.base_map.tobytes())
+        return (self.xml, self.name, tuple(int(i) for i in self.base_idx))
 
     def __eq__(self, other):
-        return isinstance(other, MJCFArm) and (self is other or self._key() == other._key())
+        return isinstance(other, MJCFArm) and (self is other or self._key == other._key)
 
     def __hash__(self):
-        return hash(self._key())
+        return hash(self._key)
 
     @property
     def m(self) -> int:

@@ -82,8 +82,8 @@ def param_relative_errors(theta_hat, theta):
 
 def _reentry(m, dt):
     left = int(m.violations) > 0
-    last = float(getattr(m, "last_violation", -math.inf))
-    back = left and bool(getattr(m, "inside_now", True))
+    last = float(m.last_violation)
+    back = left and bool(m.inside_now)
     return {"ppb_last_violation": last if left and math.isfinite(last) else None,
             "ppb_reentered": back if left else None,
             "ppb_reentry_time": (last + (dt or 0.0)) if back and math.isfinite(last) else None}
