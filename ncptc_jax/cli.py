@@ -1,4 +1,4 @@
-"""Command line: `ncptc run | compare | validate | realtime | tune | bench`.
+"""Command line: `ncptc run | compare | validate | realtime | tune | excite | bench`.
 
 Config errors print one line `config error: FIELD: message` and exit with code 2 before
 anything is compiled (an unknown --controller / --controllers name included); config
@@ -167,6 +167,12 @@ def cmd_tune(args):
     return tune_main(args)
 
 
+def cmd_excite(args):
+    from ncptc_jax.tune.excite import main as excite_main
+
+    return excite_main(args)
+
+
 def cmd_bench(args):
     from ncptc_jax.bench.bench import main as bench_main
 
@@ -207,6 +213,12 @@ def main(argv=None):
     p.add_argument("--controller", default=None,
                    help="tune this controller instead of controller.name (nclptc or any baseline)")
     p.set_defaults(fn=cmd_tune)
+    p = sub.add_parser("excite", help="optimise a Fourier reference for interval excitation; write a config using it")
+    p.add_argument("config")
+    p.add_argument("--out", default="out/excite")
+    p.add_argument("--iters", type=int, default=None, help="optimiser iterations (default excite.iters)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=cmd_excite)
     p = sub.add_parser("bench", help="throughput benchmarks")
     p.add_argument("--out", default="out/bench")
     p.add_argument("--quick", action="store_true")

@@ -119,6 +119,8 @@ def make_reference(cfg, dtype):
         a = cfg["arm"]
         return references.CircleReference(f(r["center"]), f(r["radius"]), f(2 * math.pi / r["period"]), f(r["phase"]),
                                  f(a["l1"]), f(a["l2"]), f(r["elbow"]))
+    if r["kind"] == "fourier":
+        return references.FourierReference(f(r["offset"]), f(r["a"]), f(r["b"]), f(2 * math.pi * r["base_freq"]))
     return references.SinesReference(f(r["offset"]), f(r["amp"]), f(r["freq"]), f(r["phases"]))
 
 

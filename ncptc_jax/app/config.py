@@ -57,11 +57,30 @@ COMMON: dict[str, dict[str, tuple]] = {
         "qd0": ("vec_n", 0.0, None),
     },
     "reference": {
-        "kind": ("str", REQUIRED, ("steps", "circle", "sines")),
+        "kind": ("str", REQUIRED, ("steps", "circle", "sines", "fourier")),
         "times": ("vec", [], None), "levels": ("mat", [], None), "wn": ("float", 6.0, POS),
         "center": ("vec", [0.5, 0.3], None), "radius": ("float", 0.15, POS),
         "period": ("float", 4.0, POS), "phase": ("float", 0.0, None), "elbow": ("float", 1.0, (1.0, -1.0)),
         "offset": ("vec", [], None), "amp": ("mat", [], None), "freq": ("vec", [], None), "phases": ("mat", [], None),
+        # kind = "fourier" (references.FourierReference): velocity amplitudes a, b (n, L) [rad/s]
+        # of harmonics 1..L of base_freq [Hz] about `offset`; `ncptc excite` writes them
+        "a": ("mat", [], None), "b": ("mat", [], None), "base_freq": ("float", 0.5, _rng(1e-3, 100.0)),
+    },
+    # `ncptc excite` (tune/excite.py): a Fourier reference optimised for interval excitation
+    "excite": {
+        "harmonics": ("int", 5, _rng(1, 50)),          # L, the number of harmonics
+        "base_freq": ("float", 0.5, _rng(1e-3, 100.0)),  # [Hz]; the period 1/base_freq should fit the window
+        "iters": ("int", 300, _rng(0, 100_000)),
+        "lr": ("float", 0.03, POS),
+        "seed": ("int", 0, _rng(0, 2**31 - 1)),
+        "objective": ("str", "a_optimal", ("a_optimal", "lambda_min", "cond")),
+        "sample_dt": ("float", 0.005, _rng(1e-5, 0.1)),  # [s] sampling of the window in the optimisation
+        # joint limits kept at every iterate: positions [rad] (empty: the MJCF joint range where
+        # the joint is limited, else offset -/+ q_span), speeds [rad/s], accelerations [rad/s^2]
+        "q_min": ("vec", [], None), "q_max": ("vec", [], None), "q_span": ("float", 0.8, POS),
+        "qd_max": ("vec_n", 2.0, POS), "qdd_max": ("vec_n", 15.0, POS),
+        # the reference's centre [rad]; empty: the configured reference's offset, or its q_d(0)
+        "offset": ("vec", [], None),
     },
     "ppf": {
         "chi0": ("vec_n", REQUIRED, POS), "chi_inf": ("vec_n", REQUIRED, POS),
@@ -159,7 +178,7 @@ assert set(COMMON) <= registry.RESERVED, "a common config table must be reserved
 def optional_sections() -> set[str]:
     """Tables that may be left out even where they have required fields: their fields are
     then None (a controller's table is needed only when that controller runs)."""
-    return {"realtime", "tuning", "faults", "learning", *registry.names()}
+    return {"realtime", "tuning", "faults", "learning", "excite", *registry.names()}
 
 
 def _fmt_range(c):
@@ -348,6 +367,13 @@ def _check_relations(c: dict) -> None:
         dist = float(np.linalg.norm(ref["center"]))
         if not (inner < dist - ref["radius"] and dist + ref["radius"] < reach):
             raise ConfigError("reference.radius", f"the circle leaves the workspace; need {inner:g} < |center| - radius and |center| + radius < {reach:g}")
+    elif ref["kind"] == "fourier":
+        if ref["offset"].shape != (n,):
+            raise ConfigError("reference.offset", f"must be {n} values")
+        if ref["a"].ndim != 2 or ref["a"].shape[0] != n or ref["a"].shape[1] < 1:
+            raise ConfigError("reference.a", f"must be {n} rows (one per joint) of L >= 1 values; got shape {ref['a'].shape}")
+        if ref["b"].shape != ref["a"].shape:
+            raise ConfigError("reference.b", f"must have the shape of reference.a {ref['a'].shape}; got {ref['b'].shape}")
     else:
         K = len(ref["freq"])
         if ref["offset"].shape != (n,):
@@ -386,6 +412,14 @@ def _check_relations(c: dict) -> None:
             if v is not None and len(v) and len(v) != m:
                 raise ConfigError(field, f"must have {m} values (the 2-link parameters {', '.join(PARAM_NAMES)}) "
                                   f"or be empty for {what}; got {len(v)}")
+    ex = c["excite"]
+    for key in ("q_min", "q_max", "offset"):
+        if len(ex[key]) not in (0, n):
+            raise ConfigError(f"excite.{key}", f"must be {n} values (one per joint) or empty; got {len(ex[key])}")
+    if len(ex["q_min"]) and len(ex["q_max"]):
+        for i in range(n):
+            if not ex["q_min"][i] < ex["q_max"][i]:
+                raise ConfigError(f"excite.q_min[{i}]", f"must be < excite.q_max[{i}] = {ex['q_max'][i]:g}")
     if c["plant"]["kind"] == "mjx" and c["faults"]["payload_time"] != INF:
         raise ConfigError("faults.payload_time", "payload changes are supported on the closed-form plant only")
 

@@ -51,7 +51,10 @@ def learning_gains(ctx, Gamma=None):
     ctx: registry.BuildContext;  Gamma: (m,) adaptation gains to use instead of
     learning.Gamma (Slotine-Li and composite learning have their own `Gamma`); by default
     learning.Gamma times scale^2 (Gamma_scaling = 'nominal_squared') or times ones
-    ('identity'). The projection box is [0 or -box scale, box scale]."""
+    ('identity'). The projection box is [0 or -box scale, box scale]. The IE test's
+    normalisation theta_scale is learning.parameter_scale(scale): the nominal scale with
+    parameters below 1e-3 of the largest floored there (the unit of the per-parameter
+    metrics)."""
     lc, scale, m = ctx.cfg["learning"], ctx.scale, ctx.m
     if Gamma is None:
         Gamma = lc["Gamma"] * (scale**2 if lc["Gamma_scaling"] == "nominal_squared" else np.ones(m))
@@ -59,7 +62,7 @@ def learning_gains(ctx, Gamma=None):
     lower = np.zeros(m) if lc["lower"] == "zero" else -upper
     f = ctx.f
     return learning.LearningGains(Gamma=f(Gamma), a=f(lc["a"]), T_e=f(lc["T_e"]), sigma=f(lc["sigma"]),
-                                  theta_scale=f(scale), lower=f(lower), upper=f(upper),
+                                  theta_scale=f(learning.parameter_scale(scale)), lower=f(lower), upper=f(upper),
                                   v_floor=f(lc["v_floor"]), eps_gain=f(lc["eps_gain"]))
 
 

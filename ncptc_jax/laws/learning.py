@@ -160,6 +160,25 @@ def excitation_init(m, K, dtype):
 
 IE_NORMS = ("trace", "scale")
 
+PARAM_SCALE_FLOOR = 1e-3  # relative to the largest parameter magnitude
+
+
+def parameter_scale(theta):
+    """(..., m) the scale s_i = max(|theta_i|, 1e-3 max_j |theta_j|) of each parameter
+    (NumPy, host side), taken over the last axis; 1 where every theta_j is 0. The unit of
+    "relative error" throughout: the per-parameter metrics (sim/metrics.py) measure
+    |theta_hat_i - theta_i| / s_i against the true theta, and the IE test normalises the
+    excitation matrix with D = diag(s) of the nominal theta (docs/method.md §12.13), so a
+    parameter that is (near) 0, such as a product of inertia of a symmetric link, is
+    measured against 1e-3 of the largest parameter in both, not against its own ~0 value."""
+    import numpy as np
+
+    a = np.abs(np.asarray(theta, dtype=np.float64))
+    if a.shape[-1] == 0:
+        return np.ones_like(a)
+    top = a.max(axis=-1, keepdims=True)
+    return np.where(top > 0, np.maximum(a, PARAM_SCALE_FLOOR * top), 1.0)
+
 
 def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi", norm: str = "trace"):
     """The excitation level the IE test compares with sigma (docs/method.md §12.13); no

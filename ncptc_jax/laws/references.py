@@ -76,6 +76,31 @@ class SinesReference(NamedTuple):
         return self.offset + jnp.sum(self.amp * jnp.sin(self.freq * t + self.phase), axis=-1)
 
 
+class FourierReference(NamedTuple):
+    """Finite Fourier series per joint, the excitation trajectory of robot identification
+    (Swevers, Ganseman, Tukel, De Schutter & Van Brussel, IEEE Trans. Robot. Autom. 13(5),
+    1997):
+
+      q_i(t) = offset_i + sum_{l=1}^{L} [a_il sin(l w t) - b_il cos(l w t)] / (l w),
+
+    so qd_i = sum_l a_il cos(l w t) + b_il sin(l w t): a and b are velocity amplitudes
+    [rad/s], the trajectory is periodic with period 2 pi / w, and scaling (a, b) scales the
+    excursion, velocity and acceleration together (ncptc_jax/tune/excite.py uses this to keep
+    limits exactly).
+
+    offset: (n,) [rad];  a, b: (n, L) [rad/s];  w: scalar base frequency [rad/s].
+    """
+
+    offset: jax.Array
+    a: jax.Array
+    b: jax.Array
+    w: jax.Array
+
+    def position(self, t):
+        lw = self.w * jnp.arange(1, self.a.shape[-1] + 1, dtype=self.a.dtype)  # (L,)
+        return self.offset + jnp.sum((self.a * jnp.sin(lw * t) - self.b * jnp.cos(lw * t)) / lw, axis=-1)
+
+
 def two_link_ik(x, l1, l2, elbow=1.0):
     """Inverse kinematics of a planar 2-link arm: x (2,) -> q (2,).
 

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from ncptc_jax.laws import learning
+
 
 def _finite_or_none(x):
     x = float(x)
@@ -41,19 +43,16 @@ def time_below(t, ratio, level=0.05):
     return float(t[last + 1]) if last + 1 < len(t) else None
 
 
-PARAM_SCALE_FLOOR = 1e-3  # relative to max_j |theta_j|
+PARAM_SCALE_FLOOR = learning.PARAM_SCALE_FLOOR  # relative to max_j |theta_j|
 
 
 def param_scale(theta):
     """(m,) scale s_i of each parameter for its relative error: s_i = max(|theta_i|,
     1e-3 max_j |theta_j|), so a parameter that is (near) 0 is measured against 1e-3 of the
     largest one instead of dividing by ~0. If every theta_j is 0 the scale is 1 (absolute
-    error). theta may also be (T, m) (`theta_in_force`): the scale of each row."""
-    a = np.abs(np.asarray(theta, dtype=np.float64))
-    if a.shape[-1] == 0:
-        return np.ones_like(a)
-    top = a.max(axis=-1, keepdims=True)
-    return np.where(top > 0, np.maximum(a, PARAM_SCALE_FLOOR * top), 1.0)
+    error). theta may also be (T, m) (`theta_in_force`): the scale of each row. The same
+    scale as the IE normalisation's (learning.parameter_scale)."""
+    return learning.parameter_scale(theta)
 
 
 def theta_in_force(t, theta, theta_after=None, payload_time=math.inf):
