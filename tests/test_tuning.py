@@ -215,3 +215,54 @@ def test_tuning_gradients_on_the_mjx_plant():
     assert type(b.scenario.plant).__name__.lower().startswith("mjx")
     u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(b.params.gains, spec).items()}
     _check_against_central_differences(tuner.make_cost(tuner.surrogate(b.scenario, "softsat"), train, spec), u0, "forward")
+
+
+def test_cma_es_search_minimises_a_quadratic_and_resumes(tmp_path, monkeypatch):
+    """The CMA-ES wrapper (evosax) on a known problem: a shifted quadratic in a two-leaf u,
+    from u0 = 0 to the minimum at (1, -2, 0.5); checkpointed per generation, a resumed
+    search equals the uninterrupted one."""
+    target = {"a": jnp.asarray([1.0, -2.0]), "b": jnp.asarray(0.5)}
+
+    def cost(u):
+        d = jax.flatten_util.ravel_pytree(jax.tree_util.tree_map(lambda x, y: x - y, u, target))[0]
+        return jnp.sum(d**2), None
+
+    u0 = {"a": jnp.zeros(2), "b": jnp.asarray(0.0)}
+    tc = {"seed": 3, "batch": 1}
+    ck = tmp_path / "a.json"
+    res = loop.cma_es_search(cost, cost, u0, 300, tc, ck, progress=False)
+    assert res["population"] == 4 + int(3 * np.log(3)) and res["rollouts"] == res["generations"] * res["population"]
+    assert res["train"] < 1e-3 < float(cost(u0)[0])
+    np.testing.assert_allclose(np.asarray(res["u"]["a"]), [1.0, -2.0], atol=0.05)
+    rs = [r for r, _ in res["curve"]]
+    assert rs == sorted(rs) and rs[-1] == res["rollouts"]
+    # interrupted after 5 generations, then resumed
+    real = loop.atomic_write_json
+
+    def stop(path, obj):
+        real(path, obj)
+        if obj.get("cma_es", {}).get("done") == 5:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(loop, "atomic_write_json", stop)
+    with pytest.raises(KeyboardInterrupt):
+        loop.cma_es_search(cost, cost, u0, 300, tc, tmp_path / "b.json", progress=False)
+    monkeypatch.setattr(loop, "atomic_write_json", real)
+    res_b = loop.cma_es_search(cost, cost, u0, 300, tc, tmp_path / "b.json", progress=False)
+    assert res_b["curve"] == res["curve"] and res_b["train"] == res["train"]
+
+
+def test_tuning_json_has_curves_for_every_method(tmp_path):
+    cfg = tiny_cfg(iters=2)
+    res = loop.run_tuning(cfg, tmp_path, progress=False)
+    assert set(res["curves"]) == {"gradient", "random", "cma_es"}
+    for method, pts in res["curves"].items():
+        rs = [r for r, _ in pts]
+        assert rs[0] == 0 and rs == sorted(rs), method
+        assert all(c is None or np.isfinite(c) for _, c in pts)
+    assert res["curves"]["gradient"][-1][0] == res["rollouts_used"]
+    assert res["curves"]["random"][-1][0] == res["blackbox"]["rollouts_used"]
+    assert res["curves"]["cma_es"][-1][0] == res["cma_es"]["rollouts_used"] <= res["rollouts_used"]
+    # the curves start at the held-out cost of the starting gains
+    assert res["curves"]["gradient"][0][1] == pytest.approx(res["heldout_initial_cost"])
+    assert (tmp_path / "figures" / "tuning_curves.png").stat().st_size > 0

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ncptc_jax.controllers import registry
+from ncptc_jax.controllers.base import WithBias
 from ncptc_jax.models import plants
 from ncptc_jax.laws import references
 from ncptc_jax.sim import rollout
@@ -166,9 +167,16 @@ def make_controller(name, cfg, arm, theta_true, dtype):
     cc = cfg["controller"]
     lc = cfg["learning"]
     theta0 = theta_hat0(cfg, theta_true, m) if lc["Gamma"] is not None else np.zeros(m)
+    scale = nominal_scale(cfg, theta_true, m)
+    if entry.uses_learning and lc["Gamma"] is not None and lc["bias_terms"]:
+        # n constant-torque parameters after the arm's (WithBias, docs/method.md §12.23)
+        arm = WithBias(arm)
+        theta0 = np.concatenate([theta0, np.zeros(arm.n)])
+        scale = np.concatenate([scale, np.full(arm.n, lc["bias_scale"])])
+        m = arm.m
     ctx = registry.BuildContext(cfg=cfg, arm=arm, n=arm.n, m=m, dt=cfg["run"]["dt"], dtype=dtype,
                                 ppf=make_ppf(cfg, dtype), Lambda=f(cc["Lambda"]), tau_max=f(cc["tau_max"]),
-                                scale=nominal_scale(cfg, theta_true, m), theta_hat0=f(theta0))
+                                scale=scale, theta_hat0=f(theta0))
     return entry.build(ctx, cfg[name])
 
 

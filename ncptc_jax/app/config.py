@@ -104,7 +104,7 @@ COMMON: dict[str, dict[str, tuple]] = {
         "Gamma": ("float", REQUIRED, GAIN),
         "Gamma_scaling": ("str", "nominal_squared", ("nominal_squared", "identity")),
         "a": ("float", 20.0, GAIN), "t_d": ("float", 1.2, POS), "blocks": ("int", 12, _rng(1, 1000)),
-        "T_e": ("float", REQUIRED, NONNEG), "freeze": ("str", "fixed", ("fixed", "best")),
+        "T_e": ("float", REQUIRED, NONNEG), "freeze": ("str", "fixed", ("fixed", "best", "never")),
         "sigma": ("float", 0.06, POS), "step": ("str", "implicit", ("implicit", "explicit")),
         "eps_gain": ("float", 1.0, STIFF), "v_floor": ("float", 1e-12, POS),
         "theta_hat0": ("vec", [], None), "box": ("float", 10.0, POS),
@@ -115,6 +115,11 @@ COMMON: dict[str, dict[str, tuple]] = {
         # "trace" lambda_min(D Theta D) / mean eigenvalue, in [0, 1], the same meaning on any
         # arm; "scale" lambda_min(D Theta D) (the earlier definition, arm-dependent units)
         "ie_normalisation": ("str", "trace", learning.IE_NORMS),
+        # n constant-torque parameters appended to the learning controllers' regressor
+        # (controllers.base.WithBias, docs/method.md §12.23): the constant part of a
+        # disturbance is learnt as a torque instead of biasing the arm's parameters
+        "bias_terms": ("bool", False, None),
+        "bias_scale": ("float", 1.0, POS),  # [N m] their nominal scale (Gamma, box, IE normalisation)
     },
     "tuning": {
         "iters": ("int", 30, _rng(1, 100_000)), "batch": ("int", 8, _rng(1, 1 << 20)),
@@ -444,6 +449,10 @@ def config_warnings(cfg: dict, controllers=None) -> list[str]:
     if controllers is None:
         controllers = [cc["name"], *(cc["compare"] or [])]
     out = []
+    lc = cfg.get("learning") or {}
+    if lc.get("freeze") == "never" and "T_e" in (cfg.get("_raw", {}).get("learning") or {}):
+        out.append("learning.T_e: no effect with learning.freeze = 'never' (the window is never frozen; "
+                   "no T_f bound is reported)")
     for name in dict.fromkeys(controllers):
         e = registry.get(name)
         sec = cfg.get(name)

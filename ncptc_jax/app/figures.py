@@ -34,6 +34,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
     _save(fig, outdir / "errors.png")
 
     th, theta = arrs["theta_hat"], arrs["theta"]
+    th = th[:, :len(theta)] if th.shape[1] > len(theta) else th  # learning.bias_terms: the arm's part
     if th.shape[1] == len(theta) and th.shape[1] > 0:
         m = len(theta)
         cols = min(4, m)
@@ -162,4 +163,21 @@ def latency_figure(lat_us, period_us, path, title=""):
     ax[1].set_xlabel("t [s]")
     ax[1].set_ylabel("compute time [us]")
     fig.suptitle(title, fontsize=9)
+    _save(fig, path)
+
+
+def tuning_curves_figure(curves: dict, path, title=""):
+    """Best held-out cost so far against rollouts spent, one line per tuning method
+    (tuning.json `curves`: {method: [[rollouts, heldout_cost or None], ...]})."""
+    fig, a = plt.subplots(figsize=(6.4, 3.6))
+    for i, (method, pts) in enumerate(curves.items()):
+        pts = [(r, c) for r, c in pts if c is not None]
+        if pts:
+            r, c = zip(*pts)
+            a.step(r, c, where="post", label=method, color=f"C{i}")
+    a.set_xlabel("rollouts (training batch members simulated)")
+    a.set_ylabel("held-out cost of the best so far")
+    a.set_yscale("log")
+    a.legend(fontsize=8)
+    a.set_title(title, fontsize=9)
     _save(fig, path)

@@ -11,9 +11,11 @@ or references works unchanged.
 """
 from __future__ import annotations
 
-from typing import NamedTuple, Protocol
+import dataclasses
+from typing import Any, NamedTuple, Protocol
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ncptc_jax.laws import learning
@@ -41,6 +43,45 @@ class Controller(Protocol):
     def step(self, gains, state, t, q, qd, ref): ...
 
 
+@dataclasses.dataclass(frozen=True)
+class WithBias:
+    """An arm whose regressor has n constant-torque columns appended (`learning.bias_terms`,
+    docs/method.md §12.23): Y_b(q, qd, v, a) = [Y(q, qd, v, a), I_n] (n, m + n) and
+    theta_b = [theta, d] with d (n,) a constant torque per joint [N m], so the learning law
+    estimates the constant part of a disturbance (or of any unmodelled torque, e.g. Coulomb
+    friction at one sign of the speed) instead of forcing it onto the arm's parameters. In
+    the acceleration-free split the bias columns belong to Y2 (they are not a time
+    derivative). Static and hashable (the inner arm is)."""
+
+    inner: Any
+
+    @property
+    def n(self) -> int:
+        return self.inner.n
+
+    @property
+    def m(self) -> int:
+        return self.inner.m + self.inner.n
+
+    @property
+    def n_bias(self) -> int:
+        return self.inner.n
+
+    @property
+    def param_names(self) -> tuple:
+        names = getattr(self.inner, "param_names", tuple(f"theta{i + 1}" for i in range(self.inner.m)))
+        return tuple(names) + tuple(f"bias{j + 1}" for j in range(self.inner.n))
+
+    def regressor(self, q, qd, v, a):
+        Y = self.inner.regressor(q, qd, v, a)
+        return jnp.concatenate([Y, jnp.eye(self.n, dtype=Y.dtype)], axis=1)
+
+    def split_regressor(self, q, qd):
+        Y1, Y2 = learning.split_regressor(self.inner, q, qd)
+        return (jnp.concatenate([Y1, jnp.zeros((self.n, self.n), Y1.dtype)], axis=1),
+                jnp.concatenate([Y2, jnp.eye(self.n, dtype=Y2.dtype)], axis=1))
+
+
 # ----------------------------------------------------------------------------- builder helpers
 # Shared by the builders of the controllers that learn (registry.ControllerEntry.build): they
 # read only the shared tables ([learning]) and the controller's own table.
@@ -60,17 +101,26 @@ def learning_gains(ctx, Gamma=None):
         Gamma = lc["Gamma"] * (scale**2 if lc["Gamma_scaling"] == "nominal_squared" else np.ones(m))
     upper = lc["box"] * np.maximum(scale, 1e-6)
     lower = np.zeros(m) if lc["lower"] == "zero" else -upper
+    nb = getattr(ctx.arm, "n_bias", 0)
+    if nb:  # bias torques (WithBias) take either sign
+        lower = lower.copy()
+        lower[m - nb:] = -upper[m - nb:]
     f = ctx.f
-    return learning.LearningGains(Gamma=f(Gamma), a=f(lc["a"]), T_e=f(lc["T_e"]), sigma=f(lc["sigma"]),
+    # freeze = "never": the window is never frozen (Theta_bar follows it for all t, eq. 25 with
+    # T_e = inf; docs/method.md §12.23), so new data (a payload change) are learnt
+    T_e = np.inf if lc["freeze"] == "never" else lc["T_e"]
+    return learning.LearningGains(Gamma=f(Gamma), a=f(lc["a"]), T_e=f(T_e), sigma=f(lc["sigma"]),
                                   theta_scale=f(learning.parameter_scale(scale)), lower=f(lower), upper=f(upper),
                                   v_floor=f(lc["v_floor"]), eps_gain=f(lc["eps_gain"]))
 
 
 def window_options(ctx) -> dict:
     """The static options of the excitation window from `[learning]` (t_d, blocks, freeze,
-    eigh, refresh, ie_norm), as keyword arguments of a learning controller."""
+    eigh, refresh, ie_norm), as keyword arguments of a learning controller. freeze = "never"
+    is the law's "fixed" with T_e = inf in the gains (`learning_gains`)."""
     lc = ctx.cfg["learning"]
-    return dict(t_d=lc["t_d"], blocks=lc["blocks"], freeze=lc["freeze"], eigh=lc["eigh"], refresh=lc["refresh"],
+    freeze = "fixed" if lc["freeze"] == "never" else lc["freeze"]  # "never": "fixed" at T_e = inf (learning_gains)
+    return dict(t_d=lc["t_d"], blocks=lc["blocks"], freeze=freeze, eigh=lc["eigh"], refresh=lc["refresh"],
                 ie_norm=lc["ie_normalisation"])
 
 

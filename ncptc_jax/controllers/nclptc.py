@@ -222,7 +222,8 @@ def time_bound(cfg):
     """NCLPTC's predefined-time bound T_f <= T_s + T_c + T_e on the identification (and hence
     convergence) time, with learning.freeze = 'fixed'. None with freeze = 'best': the window
     is then the best-excited one seen so far, taken at a data-dependent time (any block end,
-    also after the configured T_e), so T_s + T_c + T_e is not a bound."""
+    also after the configured T_e), so T_s + T_c + T_e is not a bound; None with freeze =
+    'never' (the window is never frozen)."""
     if cfg["learning"]["freeze"] != "fixed":
         return None
     g = cfg["nclptc"]

@@ -127,7 +127,10 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, pa
       param_error_worst_final: the largest of them; param_worst_name: its parameter's name;
       param_time_5pct_all: the time after which EVERY parameter stays within 5 % of its own
         scale (max_i of the relative errors < 0.05, as `time_below`), None if never.
-    A non-finite estimate makes its error None, and the worst error / name None."""
+    A non-finite estimate makes its error None, and the worst error / name None.
+    bias_hat_final: (n,) the estimated constant torques [N m] with learning.bias_terms (the
+    columns of theta_hat after the arm's parameters), else None; the parameter figures
+    above are of the arm's parameters only."""
     r, m = traj.record, traj.metrics
     t = np.asarray(r.t)
     e = np.asarray(r.q) - np.asarray(r.q_d)
@@ -156,6 +159,10 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, pa
     out["payload_change_time"] = float(payload_time) if changes else None
     th = np.asarray(r.theta_hat)
     theta = np.asarray(theta, dtype=np.float64)
+    out["bias_hat_final"] = None
+    if learns and th.shape[-1] > len(theta):  # learning.bias_terms: the n bias torques follow theta
+        out["bias_hat_final"] = _finite_list(th[-1, len(theta):]) if len(t) else None
+        th = th[:, :len(theta)]
     if learns and th.shape[-1] == len(theta):
         th_t = theta_in_force(t, theta, theta_after if changes else None, payload_time if changes else math.inf)
         out["theta_in_force_final"] = _finite_list(th_t[-1]) if len(t) else None

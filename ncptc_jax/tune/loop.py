@@ -1,5 +1,6 @@
 """`ncptc tune CONFIG --out DIR [--resume]`: gradient tuning with optax, checkpointed
-atomically every iteration, with a random-search baseline at the same rollout budget."""
+atomically every iteration, with two black-box baselines at the same rollout budget (random
+search and CMA-ES, evosax), and the curves of best held-out cost against rollouts."""
 from __future__ import annotations
 
 import copy
@@ -114,6 +115,7 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     # rollouts per iteration: the gradient (p + 1 tangent-carrying for jacfwd, forward +
     # backward for reverse) and, with a surrogate, one more batch for the true cost
     per_iter = tc["batch"] * (((p + 1) if tc["grad_mode"] == "forward" else 2) + int(use_sur))
+    ho_start = cost_ho(u0)[0]
     t0 = time.perf_counter()
     bar = tqdm(range(start, iters), desc="tune", disable=not progress, initial=start, total=iters)
     for it in bar:
@@ -128,10 +130,13 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
                         "omega_margin": om, "iota_margin": io})
         if np.isfinite(float(v)) and (best is None or float(v) < best["cost"]):
             # the selected iterate: lowest true training cost seen (never the held-out batch)
-            best = {"iter": it, "cost": float(v), "u": {k: tuner.as_number(x) for k, x in u.items()}}
+            best = {"iter": it, "cost": float(v), "u": {k: tuner.as_number(x) for k, x in u.items()},
+                    "heldout": _fin(cost_ho(u)[0])}  # for the curves only; selection never reads it
         upd, opt_state = opt.update(g, opt_state, u)
         u = optax.apply_updates(u, upd)
         rollouts += per_iter
+        history[-1]["rollouts"] = rollouts
+        history[-1]["best_heldout"] = best["heldout"] if best is not None else _fin(ho_start)
         bar.set_postfix(cost=f"{float(v):.4g}")
         leaves = jax.tree_util.tree_leaves(opt_state)
         atomic_write_json(ckpt, {"iter": it + 1, "u": {k: tuner.as_number(x) for k, x in u.items()},
@@ -165,15 +170,21 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         cost_many = lambda U: jnp.stack([cost_tr(jax.tree_util.tree_map(lambda x: x[0], U))[0]])
     else:  # candidates x batch in one vmapped call (for a GPU)
         cost_many = jax.jit(jax.vmap(lambda uu: tuner.make_cost(scn, train, spec, name)(uu)[0]))
+    bb.setdefault("curve", [])
     bar = tqdm(total=n_eval, initial=bb["done"], desc="random search", disable=not progress)
     while bb["done"] < n_eval:
         lo = bb["done"]
         idx = np.minimum(np.arange(lo, lo + chunk), n_eval - 1)  # a short last chunk repeats its end
         cs = np.asarray(cost_many({k: v[idx] for k, v in cands.items()}), dtype=np.float64)
+        improved = False
         for i, c in zip(idx[: min(chunk, n_eval - lo)], cs):
             if np.isfinite(c) and c < bb["best_cost"]:
-                bb["best"], bb["best_cost"] = int(i), float(c)
+                bb["best"], bb["best_cost"], improved = int(i), float(c), True
+        if improved or not bb["curve"]:  # held-out cost of the best-by-training candidate (curves only)
+            bu = u0 if bb["best"] < 0 else {k: v[bb["best"]] for k, v in cands.items()}
+            bb["best_heldout"] = _fin(cost_ho(bu)[0])
         bb["done"] = min(n_eval, lo + chunk)
+        bb["curve"].append([bb["done"] * tc["batch"], bb["best_heldout"]])
         bar.update(bb["done"] - lo)
         st = json.loads(ckpt.read_text())
         st["blackbox"] = bb
@@ -182,7 +193,8 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     best_u = u0 if bb["best"] < 0 else {k: v[bb["best"]] for k, v in cands.items()}
     best_c = bb["best_cost"]
     bb_ho = float(cost_ho(best_u)[0])
-    fin = lambda x: float(x) if np.isfinite(float(x)) else None
+    cma = cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress)
+    fin = _fin
     result = {
         "history": history, "train_initial_cost": fin(init_tr), "train_final_cost": fin(final_tr),
         "heldout_initial_cost": fin(ho_init), "heldout_final_cost": fin(ho_final),
@@ -196,12 +208,87 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         "device": str(jax.devices()[0].device_kind),
         "blackbox": {"method": "random_search", "rollouts_used": n_eval * tc["batch"], "heldout_cost": fin(bb_ho),
                      "train_cost": fin(best_c), "gains": {k: tuner.as_number(x) for k, x in tuner.constrained(best_u, spec, name).items()}},
+        "cma_es": {"method": "cma_es (evosax)", "rollouts_used": cma["rollouts"], "heldout_cost": cma["heldout"],
+                   "train_cost": cma["train"], "population": cma["population"], "generations": cma["generations"],
+                   "sigma_init": CMA_SIGMA,
+                   "gains": {k: tuner.as_number(x) for k, x in tuner.constrained(cma["u"], spec, name).items()}},
+        # best held-out cost so far (of each method's best-by-training candidate) against the
+        # rollouts spent: the tuner comparison of docs/method.md §13
+        "curves": {"gradient": [[0, fin(ho_start)]] + [[h["rollouts"], h["best_heldout"]] for h in history
+                                                      if "rollouts" in h],
+                   "random": [[0, fin(ho_start)]] + bb["curve"], "cma_es": [[0, fin(ho_start)]] + cma["curve"]},
         "controller": name,
         "final_gains": {k: tuner.as_number(x) for k, x in tuner.constrained(u, spec, name).items()},
     }
     atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u, spec, name)))
+    from ncptc_jax.app.figures import tuning_curves_figure
+
+    tuning_curves_figure(result["curves"], out / "figures" / "tuning_curves.png", title=f"{name}, {cfg.get('_path', '')}")
     atomic_write_json(out / "tuning.json", result)
     return result
+
+
+def _fin(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+CMA_SIGMA = 0.7  # initial step size in u, the spread of the random search
+
+
+def cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress=True):
+    """CMA-ES (evosax) in the tuner's unconstrained coordinates u from u0 with step size
+    CMA_SIGMA, n_eval candidates in all (the random search's budget), each candidate one
+    training-batch rollout; the mean is never evaluated separately. The population is
+    evosax's default for CMA-ES, 4 + floor(3 ln p). A non-finite cost is replaced by the
+    worst finite one of its generation plus 1 (or 1e30). Checkpointed per generation in
+    `ckpt` (key "cma_es"): the evosax state's leaves, so a resumed run continues the same
+    search. Returns {u, train, heldout, rollouts, population, generations, curve}, curve:
+    [rollouts, held-out cost of the best-by-training candidate so far] per generation."""
+    from evosax.algorithms import CMA_ES
+
+    flat0, unravel = jax.flatten_util.ravel_pytree(u0)
+    p = flat0.size
+    pop = 4 + int(3 * np.log(p))
+    gens = max(1, n_eval // pop)
+    es = CMA_ES(population_size=pop, solution=flat0)
+    params = es.default_params.replace(std_init=CMA_SIGMA)
+    key = jax.random.PRNGKey(tc["seed"] + 11)
+    state0 = es.init(key, flat0, params)
+    saved = json.loads(ckpt.read_text()).get("cma_es") if ckpt.exists() else None
+    if saved is not None and saved.get("gens") == gens and saved.get("pop") == pop:
+        ref, treedef = jax.tree_util.tree_flatten(state0)
+        state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x, dtype=r.dtype) for x, r in zip(saved["state"], ref)])
+        done, best, best_c, best_ho, curve = saved["done"], saved["best"], saved["best_cost"], saved["best_heldout"], saved["curve"]
+        best = None if best is None else jnp.asarray(best, flat0.dtype)
+    else:
+        state, done, best, best_c, best_ho, curve = state0, 0, None, np.inf, _fin(cost_ho(u0)[0]), []
+    ask = jax.jit(es.ask)
+    tell = jax.jit(es.tell)
+    bar = tqdm(total=gens, initial=done, desc="cma-es", disable=not progress)
+    for g in range(done, gens):
+        ka, kt = jax.random.split(jax.random.fold_in(key, g))
+        X, state = ask(ka, state, params)
+        cs = np.array([float(cost_tr(unravel(X[i]))[0]) for i in range(pop)])
+        ok = np.isfinite(cs)
+        if ok.any() and cs[ok].min() < best_c:
+            i = int(np.argmin(np.where(ok, cs, np.inf)))
+            best, best_c = X[i], float(cs[i])
+            best_ho = _fin(cost_ho(unravel(best))[0])
+        fill = (cs[ok].max() + 1.0) if ok.any() else 1e30
+        state, _ = tell(kt, X, jnp.asarray(np.where(ok, cs, fill), flat0.dtype), state, params)
+        curve.append([(g + 1) * pop * tc["batch"], best_ho])
+        bar.update(1)
+        st = json.loads(ckpt.read_text()) if ckpt.exists() else {}
+        st["cma_es"] = {"gens": gens, "pop": pop, "done": g + 1, "state": [_finite_list(x) for x in jax.tree_util.tree_leaves(state)],
+                        "best": None if best is None else np.asarray(best).tolist(), "best_cost": best_c,
+                        "best_heldout": best_ho, "curve": curve}
+        atomic_write_json(ckpt, st)
+    bar.close()
+    u = u0 if best is None else unravel(best)
+    return {"u": u, "train": _fin(best_c) if best is not None else _fin(cost_tr(u0)[0]),
+            "heldout": _fin(cost_ho(u)[0]), "rollouts": gens * pop * tc["batch"], "population": pop,
+            "generations": gens, "curve": curve}
 
 
 def main(args):
@@ -211,6 +298,6 @@ def main(args):
     res = run_tuning(cfg, Path(args.out), resume=args.resume, iters=args.iters)
     print(f"train {res['train_initial_cost']} -> {res['train_final_cost']}; held-out "
           f"{res['heldout_initial_cost']} -> {res['heldout_final_cost']} "
-          f"(random search at equal budget: {res['blackbox']['heldout_cost']}); "
+          f"(random search at equal budget: {res['blackbox']['heldout_cost']}; CMA-ES: {res['cma_es']['heldout_cost']}); "
           f"held-out violations {res['heldout_ppb_violations']} -> {args.out}/tuning.json")
     return 0
