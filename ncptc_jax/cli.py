@@ -91,6 +91,17 @@ def cmd_run(args):
 def cmd_compare(args):
     names = None if args.controllers is None else _check_controllers([x.strip() for x in args.controllers.split(",")])
     cfg = _load(args.config)
+    if args.tuned:
+        from ncptc_jax.app.config import ConfigError
+        from ncptc_jax.tune.fair import compare_tuned
+
+        if args.budget is not None and args.budget < cfg["tuning"]["batch"]:
+            raise ConfigError("--budget", f"must be at least tuning.batch = {cfg['tuning']['batch']} rollouts")
+        _warn(cfg, names)
+        doc = compare_tuned(cfg, Path(args.out), budget=args.budget, names=names, resume=args.resume)
+        print(f"-> {args.out}/comparison_tuned.json ({len(doc['controllers'])} controllers, "
+              f"{doc['budget']} training rollouts each)")
+        return 0
     nominal = _nominal_line(cfg)
     from ncptc_jax.app import api
     from ncptc_jax.app.compare import markdown_table
@@ -192,6 +203,11 @@ def main(argv=None):
     p.add_argument("config")
     p.add_argument("--out", default="out/compare")
     p.add_argument("--controllers", default=None, help="comma-separated subset")
+    p.add_argument("--tuned", action="store_true",
+                   help="tune every controller first (CMA-ES, same budget and training batch), then compare "
+                        "paper and tuned gains on the same held-out batch")
+    p.add_argument("--budget", type=int, default=None, help="--tuned: training rollouts per controller")
+    p.add_argument("--resume", action="store_true", help="--tuned: keep the controllers already done")
     p.set_defaults(fn=cmd_compare)
     p = sub.add_parser("validate", help="check a config without running it")
     p.add_argument("config")

@@ -3,10 +3,8 @@
 its design bound."""
 import pathlib
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from ncptc_jax.app import build, config
 from ncptc_jax.app.api import run_metrics, simulate

@@ -266,3 +266,29 @@ def test_tuning_json_has_curves_for_every_method(tmp_path):
     # the curves start at the held-out cost of the starting gains
     assert res["curves"]["gradient"][0][1] == pytest.approx(res["heldout_initial_cost"])
     assert (tmp_path / "figures" / "tuning_curves.png").stat().st_size > 0
+
+
+def test_compare_tuned_gives_every_controller_the_same_budget_and_batches(tmp_path):
+    from ncptc_jax.cli import main
+    from ncptc_jax.tune import fair
+
+    cfg = tiny_cfg()
+    doc = fair.compare_tuned(cfg, tmp_path, budget=20, names=["nclptc", "ftsmc"], progress=False)
+    res = doc["controllers"]
+    assert set(res) == {"nclptc", "ftsmc"} and doc["budget"] == 20
+    for name, r in res.items():
+        assert r["rollouts_used"] <= 20 or r["generations"] == 1
+        assert r["paper"]["rollouts"] == r["tuned"]["rollouts"] == cfg["tuning"]["heldout"]
+        assert r["train_cost_tuned"] <= r["train_cost_paper"] * (1 + 1e-12)  # the configured gains are the incumbent
+        assert (tmp_path / f"tuned_{name}.toml").exists()
+    # the held-out statistics at the paper gains are those of the tuner's own held-out cost at u = 0
+    c, b, spec, train, held = loop.setup(dict(cfg, controller=dict(cfg["controller"], name="ftsmc")))
+    u0 = tuner.init_u(b.params.gains, spec, "ftsmc")
+    v, _ = tuner.make_cost(b.scenario, held, spec, "ftsmc")(u0)
+    assert res["ftsmc"]["paper"]["cost_mean"] == pytest.approx(float(v), rel=1e-9)
+    md = (tmp_path / "comparison_tuned.md").read_text()
+    assert "Paper (configured) gains" in md and "Tuned gains" in md and "| ftsmc |" in md
+    # resume keeps what is done; a bad budget is a config error before anything runs
+    doc2 = fair.compare_tuned(cfg, tmp_path, budget=20, names=["nclptc", "ftsmc"], resume=True, progress=False)
+    assert doc2["controllers"] == doc["controllers"]
+    assert main(["compare", "case1_regulation", "--tuned", "--budget", "1", "--out", str(tmp_path / "x")]) == 2

@@ -192,8 +192,10 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     bar.close()
     best_u = u0 if bb["best"] < 0 else {k: v[bb["best"]] for k, v in cands.items()}
     best_c = bb["best_cost"]
-    bb_ho = float(cost_ho(best_u)[0])
-    cma = cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress)
+    bb_ho, bb_met = cost_ho(best_u)
+    bb_ho = float(bb_ho)
+    cma = cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress,
+                        cost_many=None if chunk == 1 else cost_many)
     fin = _fin
     result = {
         "history": history, "train_initial_cost": fin(init_tr), "train_final_cost": fin(final_tr),
@@ -207,9 +209,12 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         "wall_time_s": wall, "total_wall_s": time.perf_counter() - t_start,
         "device": str(jax.devices()[0].device_kind),
         "blackbox": {"method": "random_search", "rollouts_used": n_eval * tc["batch"], "heldout_cost": fin(bb_ho),
-                     "train_cost": fin(best_c), "gains": {k: tuner.as_number(x) for k, x in tuner.constrained(best_u, spec, name).items()}},
+                     "train_cost": fin(best_c), "heldout_ppb_violations": int(np.sum(np.asarray(bb_met.violations))),
+                     "heldout_tau_peak": float(np.max(np.asarray(bb_met.tau_peak))),
+                     "gains": {k: tuner.as_number(x) for k, x in tuner.constrained(best_u, spec, name).items()}},
         "cma_es": {"method": "cma_es (evosax)", "rollouts_used": cma["rollouts"], "heldout_cost": cma["heldout"],
                    "train_cost": cma["train"], "population": cma["population"], "generations": cma["generations"],
+                   "heldout_ppb_violations": cma["heldout_ppb_violations"], "heldout_tau_peak": cma["heldout_tau_peak"],
                    "sigma_init": CMA_SIGMA,
                    "gains": {k: tuner.as_number(x) for k, x in tuner.constrained(cma["u"], spec, name).items()}},
         # best held-out cost so far (of each method's best-by-training candidate) against the
@@ -236,15 +241,20 @@ def _fin(x):
 CMA_SIGMA = 0.7  # initial step size in u, the spread of the random search
 
 
-def cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress=True):
+def cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress=True, cost_many=None):
     """CMA-ES (evosax) in the tuner's unconstrained coordinates u from u0 with step size
     CMA_SIGMA, n_eval candidates in all (the random search's budget), each candidate one
     training-batch rollout; the mean is never evaluated separately. The population is
-    evosax's default for CMA-ES, 4 + floor(3 ln p). A non-finite cost is replaced by the
+    evosax's default for CMA-ES, 4 + floor(3 ln p). The start u0 is the incumbent: the
+    result is u0 unless a candidate's training cost is lower. A non-finite cost is replaced by the
     worst finite one of its generation plus 1 (or 1e30). Checkpointed per generation in
     `ckpt` (key "cma_es"): the evosax state's leaves, so a resumed run continues the same
-    search. Returns {u, train, heldout, rollouts, population, generations, curve}, curve:
-    [rollouts, held-out cost of the best-by-training candidate so far] per generation."""
+    search. Returns {u, train, heldout, rollouts, population, generations, curve,
+    heldout_ppb_violations, heldout_tau_peak (None where cost_ho gives no rollout metrics)}, curve:
+    [rollouts, held-out cost of the best-by-training candidate so far] per generation.
+    cost_many: None, one call of cost_tr per candidate (the CPU way); else a function of a
+    u pytree with a leading population axis returning (pop,) costs (one vmapped call per
+    generation, `tuning.blackbox_chunk` > 1, for a GPU)."""
     from evosax.algorithms import CMA_ES
 
     flat0, unravel = jax.flatten_util.ravel_pytree(u0)
@@ -262,14 +272,19 @@ def cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress=True):
         done, best, best_c, best_ho, curve = saved["done"], saved["best"], saved["best_cost"], saved["best_heldout"], saved["curve"]
         best = None if best is None else jnp.asarray(best, flat0.dtype)
     else:
-        state, done, best, best_c, best_ho, curve = state0, 0, None, np.inf, _fin(cost_ho(u0)[0]), []
+        # the start u0 is the incumbent (as in the random search): a candidate must beat it
+        c0 = float(cost_tr(u0)[0])
+        state, done, best, best_c, best_ho, curve = state0, 0, None, c0 if np.isfinite(c0) else np.inf, _fin(cost_ho(u0)[0]), []
     ask = jax.jit(es.ask)
     tell = jax.jit(es.tell)
     bar = tqdm(total=gens, initial=done, desc="cma-es", disable=not progress)
     for g in range(done, gens):
         ka, kt = jax.random.split(jax.random.fold_in(key, g))
         X, state = ask(ka, state, params)
-        cs = np.array([float(cost_tr(unravel(X[i]))[0]) for i in range(pop)])
+        if cost_many is None:
+            cs = np.array([float(cost_tr(unravel(X[i]))[0]) for i in range(pop)])
+        else:
+            cs = np.asarray(cost_many(jax.vmap(unravel)(X)), dtype=np.float64)
         ok = np.isfinite(cs)
         if ok.any() and cs[ok].min() < best_c:
             i = int(np.argmin(np.where(ok, cs, np.inf)))
@@ -286,9 +301,14 @@ def cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress=True):
         atomic_write_json(ckpt, st)
     bar.close()
     u = u0 if best is None else unravel(best)
+    ho, ho_met = cost_ho(u)
+    viol = getattr(ho_met, "violations", None)
+    peak = getattr(ho_met, "tau_peak", None)
     return {"u": u, "train": _fin(best_c) if best is not None else _fin(cost_tr(u0)[0]),
-            "heldout": _fin(cost_ho(u)[0]), "rollouts": gens * pop * tc["batch"], "population": pop,
-            "generations": gens, "curve": curve}
+            "heldout": _fin(ho), "rollouts": gens * pop * tc["batch"], "population": pop,
+            "generations": gens, "curve": curve,
+            "heldout_ppb_violations": None if viol is None else int(np.sum(np.asarray(viol))),
+            "heldout_tau_peak": None if peak is None else float(np.max(np.asarray(peak)))}
 
 
 def main(args):
