@@ -47,9 +47,10 @@ class Controller(Protocol):
 class WithBias:
     """An arm whose regressor has n constant-torque columns appended (`learning.bias_terms`,
     docs/method.md §12.23): Y_b(q, qd, v, a) = [Y(q, qd, v, a), I_n] (n, m + n) and
-    theta_b = [theta, d] with d (n,) a constant torque per joint [N m], so the learning law
-    estimates the constant part of a disturbance (or of any unmodelled torque, e.g. Coulomb
-    friction at one sign of the speed) instead of forcing it onto the arm's parameters. In
+    theta_b = [theta, b] with b (n,) a constant torque per joint [N m] in the model
+    tau = Y theta + b, so the learning law estimates the constant part of a disturbance d
+    acting on the plant as b = -d (or of any unmodelled torque, e.g. Coulomb friction at one
+    sign of the speed) instead of forcing it onto the arm's parameters. In
     the acceleration-free split the bias columns belong to Y2 (they are not a time
     derivative). Static and hashable (the inner arm is)."""
 

@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ncptc_jax.laws import linalg
 from ncptc_jax.laws.torque import predefined_time_gain
@@ -171,8 +172,6 @@ def parameter_scale(theta):
     excitation matrix with D = diag(s) of the nominal theta (docs/method.md §12.13), so a
     parameter that is (near) 0, such as a product of inertia of a symmetric link, is
     measured against 1e-3 of the largest parameter in both, not against its own ~0 value."""
-    import numpy as np
-
     a = np.abs(np.asarray(theta, dtype=np.float64))
     if a.shape[-1] == 0:
         return np.ones_like(a)

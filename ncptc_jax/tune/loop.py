@@ -271,6 +271,7 @@ def cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress=True, cost_ma
         state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x, dtype=r.dtype) for x, r in zip(saved["state"], ref)])
         done, best, best_c, best_ho, curve = saved["done"], saved["best"], saved["best_cost"], saved["best_heldout"], saved["curve"]
         best = None if best is None else jnp.asarray(best, flat0.dtype)
+        best_c = np.inf if best_c is None else best_c  # JSON holds no inf
     else:
         # the start u0 is the incumbent (as in the random search): a candidate must beat it
         c0 = float(cost_tr(u0)[0])
@@ -296,7 +297,7 @@ def cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress=True, cost_ma
         bar.update(1)
         st = json.loads(ckpt.read_text()) if ckpt.exists() else {}
         st["cma_es"] = {"gens": gens, "pop": pop, "done": g + 1, "state": [_finite_list(x) for x in jax.tree_util.tree_leaves(state)],
-                        "best": None if best is None else np.asarray(best).tolist(), "best_cost": best_c,
+                        "best": None if best is None else np.asarray(best).tolist(), "best_cost": _fin(best_c),
                         "best_heldout": best_ho, "curve": curve}
         atomic_write_json(ckpt, st)
     bar.close()
