@@ -12,7 +12,9 @@ horizons:
 
 `python -m ncptc_jax.bench.robustness_sweep --out DIR` writes DIR/sweep.json (per variant:
 whether metrics.json was written, diverged, violations, whether the error was back inside
-and stayed to the end, re-entry time, worst parameter error) and prints a table.
+and stayed to the end, re-entry time, worst parameter error) and prints a table;
+`--set remedies` runs the remedies table of the README (the shipped disturbance and payload
+faults with the robust term, bias torques and an open window) into DIR/remedies.json.
 """
 from __future__ import annotations
 
@@ -57,8 +59,37 @@ def variants(case: str):
     return out
 
 
-def run_variant(case, idx, name, over, work: Path):
-    raw = config.apply_overrides(config.read_raw(config.resolve_path(CASES[case])), over)
+KR = {"nclptc.K_r": [1.6, 0.6], "nclptc.delta_r": 0.05}  # the robust term at the shipped faults' bound
+
+
+def remedies(case: str):
+    """(name, config, overrides) of the remedies table (README, Robustness): the shipped
+    disturbance and payload faults and the exciting 2-link run with a disturbance, with and
+    without the robust term, bias torques and an open window."""
+    dist, pay = f"faults/{case}_disturbance", f"faults/{case}_payload"
+    out = [("disturbance, as shipped", dist, {}),
+           ("disturbance + K_r", dist, dict(KR)),
+           ("disturbance + K_r + bias terms", dist, {**KR, "learning.bias_terms": True}),
+           ("disturbance + K_r, window never frozen", dist, {**KR, "learning.freeze": "never"}),
+           ("disturbance + K_r + bias, window never frozen", dist,
+            {**KR, "learning.freeze": "never", "learning.bias_terms": True}),
+           ("disturbance + K_r = 3.0 / 1.0", dist, {"nclptc.K_r": [3.0, 1.0], "nclptc.delta_r": 0.05}),
+           ("payload, as shipped", pay, {}),
+           ("payload, window never frozen", pay, {"learning.freeze": "never"}),
+           ("payload + K_r, window never frozen", pay, {**KR, "learning.freeze": "never"})]
+    if case == "case1":
+        d = {"faults.d_bias": [0.5, 0.2]}
+        ds = {"faults.d_amp": [1.0, 0.3], "faults.d_freq": [6.0, 9.0], "faults.d_bias": [0.5, 0.2]}
+        out += [("exciting 2-link, constant d, no bias terms", "excitation/two_link", d),
+                ("exciting 2-link, constant d, bias terms", "excitation/two_link", {**d, "learning.bias_terms": True}),
+                ("exciting 2-link, shipped sinusoid + K_r", "excitation/two_link", {**ds, **KR}),
+                ("exciting 2-link, shipped sinusoid + K_r + bias", "excitation/two_link",
+                 {**ds, **KR, "learning.bias_terms": True})]
+    return out
+
+
+def run_variant(case, idx, name, over, work: Path, source=None):
+    raw = config.apply_overrides(config.read_raw(config.resolve_path(source or CASES[case])), over)
     cfg_path = work / f"{case}_{idx}.toml"
     cfg_path.write_text(to_toml(raw))
     out = cfg_path.with_suffix("")
@@ -83,18 +114,22 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="out/robustness_sweep")
     ap.add_argument("--cases", default="case1,case2")
+    ap.add_argument("--set", default="sweep", choices=["sweep", "remedies"],
+                    help="sweep: the variants above (sweep.json); remedies: the remedies table (remedies.json)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for case in args.cases.split(","):
-            for idx, (name, over) in enumerate(variants(case)):
-                rows.append(run_variant(case, idx, name, over, Path(tmp)))
+            todo = ([(n, None, o) for n, o in variants(case)] if args.set == "sweep" else remedies(case))
+            for idx, (name, source, over) in enumerate(todo):
+                rows.append(run_variant(case, idx, name, over, Path(tmp), source))
+                rows[-1]["config"] = source or CASES[case]
                 r = rows[-1]
                 print(f"{case} | {name} | metrics.json {r['metrics_written']} | violations {r.get('violations')} | "
                       f"back inside to the end {r.get('back_inside_to_end')} (from {r.get('reentry_time')}) | "
                       f"worst param {r.get('worst_param_error')}")
-                atomic_write_json(out / "sweep.json", {"rows": rows})
+                atomic_write_json(out / f"{args.set}.json", {"rows": rows})
     ok = all(r["metrics_written"] and r.get("back_inside_to_end") and not r.get("diverged") for r in rows)
     print(f"all variants back inside to the end, none diverged: {ok}")
     return 0 if all(r["metrics_written"] for r in rows) else 1
