@@ -16,9 +16,11 @@ objective is, by excite.objective:
 
   * "a_optimal" (default): log(mean(ev) mean(1/ev)), the A-optimal design criterion
     (tr (D Theta D)^-1, the summed variance of least-squares estimates, made dimensionless
-    by the mean eigenvalue). It is smooth and an upper bound of -log(level) that the
-    smallest eigenvalues dominate; maximising lambda_min itself is not smooth where the
-    smallest eigenvalues cross, and Adam on it oscillated on the 46-parameter arm;
+    by the mean eigenvalue). It is smooth, the smallest eigenvalues dominate it, and it lies
+    between -log(level) - log(m) and -log(level) (mean(1/ev) is between 1/(m ev_min) and
+    1/ev_min); maximising lambda_min itself is not smooth where the smallest eigenvalues
+    cross, and Adam on it oscillated on the 46-parameter arm in an exploratory run (not
+    kept);
   * "lambda_min": -log(level) directly;
   * "cond": log(lambda_max / lambda_min).
 
