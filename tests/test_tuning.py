@@ -286,9 +286,34 @@ def test_compare_tuned_gives_every_controller_the_same_budget_and_batches(tmp_pa
     u0 = tuner.init_u(b.params.gains, spec, "ftsmc")
     v, _ = tuner.make_cost(b.scenario, held, spec, "ftsmc")(u0)
     assert res["ftsmc"]["paper"]["cost_mean"] == pytest.approx(float(v), rel=1e-9)
+    costs = res["ftsmc"]["paper"]["costs"]  # every held-out rollout, whose mean is the table's
+    assert len(costs) == cfg["tuning"]["heldout"] and np.mean(costs) == pytest.approx(float(v), rel=1e-9)
+    assert (tmp_path / "figures" / "heldout_spread.png").stat().st_size > 0
     md = (tmp_path / "comparison_tuned.md").read_text()
     assert "Paper (configured) gains" in md and "Tuned gains" in md and "| ftsmc |" in md
     # resume keeps what is done; a bad budget is a config error before anything runs
     doc2 = fair.compare_tuned(cfg, tmp_path, budget=20, names=["nclptc", "ftsmc"], resume=True, progress=False)
     assert doc2["controllers"] == doc["controllers"]
     assert main(["compare", "case1_regulation", "--tuned", "--budget", "1", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_tuned_config_of_a_config_with_scalar_per_joint_fields(tmp_path):
+    """A config may give a per-joint field as one number (the VP-6242's ppf.chi0): the
+    tuned config written from it is complete and valid, and keeps the tuned gains and the
+    tuning torque limit (regression: tuned_config read len(ppf.chi0))."""
+    raw = copy.deepcopy(raw_config())
+    raw["ppf"]["chi0"] = 0.2
+    raw["initial"]["e0"] = 0.05
+    raw["tuning"] = {"tau_max": 30.0}
+    cfg = validate(raw)
+    cfg["_raw"] = raw
+    _, b, spec, _, _ = loop.setup(cfg)
+    u = tuner.init_u(b.params.gains, spec)
+    out = loop.tuned_config(cfg["_raw"], u, spec)
+    assert out["controller"]["tau_max"] == 30.0 and "tuning" not in out
+    c = tuner.constrained(u, spec)
+    np.testing.assert_allclose(out["nclptc"]["k"], np.asarray(c["k"]), rtol=1e-12)
+    p = tmp_path / "t.toml"
+    p.write_text(loop.to_toml(out))
+    from ncptc_jax.app.config import load
+    load(p)

@@ -101,8 +101,8 @@ def test_inf_is_allowed_where_it_means_no_limit():
 
 
 def test_shipped_configs_validate():
-    paths = sorted((ROOT / "configs").glob("*.toml")) + sorted((ROOT / "configs" / "faults").glob("*.toml"))
-    assert len(paths) >= 16
+    paths = sorted((ROOT / "configs").rglob("*.toml"))  # every shipped config, sub-folders included
+    assert len(paths) >= 24
     for p in paths:
         load(p)
 

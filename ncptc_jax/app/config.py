@@ -126,6 +126,9 @@ COMMON: dict[str, dict[str, tuple]] = {
         "heldout": ("int", 16, _rng(1, 1 << 20)), "lr": ("float", 0.05, POS), "clip": ("float", 1.0, POS),
         "grad_mode": ("str", "forward", ("forward", "reverse")),
         "blackbox_chunk": ("int", 1, _rng(1, 1 << 16)), "per_joint": ("bool", False, None),
+        # the gains tuned.toml holds: "best", the lowest training cost of the gradient tuner,
+        # random search and CMA-ES; "gradient", the gradient tuner's (docs/method.md §13)
+        "select": ("str", "best", ("best", "gradient")),
         "tau_max": ("vec_n", INF, POS), "grad_surrogate": ("str", "softsat", ("softsat", "tanh", "none")), "e0_spread": ("float", 0.5, _rng(0.0, 1.0)),
         "payload_spread": ("float", 0.2, _rng(0.0, 0.9)), "Tc_floor": ("float", 0.3, POS),
         "horizon": ("float", 2.0, POS), "w_ise": ("float", 1.0, NONNEG), "w_effort": ("float", 1e-4, NONNEG),

@@ -181,3 +181,36 @@ def tuning_curves_figure(curves: dict, path, title=""):
     a.legend(fontsize=8)
     a.set_title(title, fontsize=9)
     _save(fig, path)
+
+
+def heldout_spread_figure(results: dict, path, title=""):
+    """The fair comparison's held-out spread (comparison_tuned.json `controllers`): per
+    controller, paper and tuned gains side by side on a log scale; a bar to the mean, a
+    +- one standard deviation error bar, the min-max range as a thin line and, where the
+    entry has them (`costs`), every held-out rollout as a dot; the count of rollouts with
+    a bound violation above each."""
+    names = list(results)
+    fig, a = plt.subplots(figsize=(max(6.4, 1.1 * len(names) + 2), 3.8))
+    for j, which in enumerate(("paper", "tuned")):
+        for i, n in enumerate(names):
+            s = results[n][which]
+            if s.get("cost_mean") is None:
+                continue
+            x = i + (j - 0.5) * 0.36
+            col = f"C{j}"
+            a.vlines(x, s["cost_min"], s["cost_max"], color=col, lw=0.8)
+            lo = max(s["cost_mean"] - s["cost_std"], s["cost_min"])
+            a.errorbar(x, s["cost_mean"], yerr=[[s["cost_mean"] - lo], [s["cost_std"]]], fmt="o", color=col,
+                       ms=5, capsize=3, label=("paper gains" if j == 0 else "tuned gains") if i == 0 else None)
+            if s.get("costs"):
+                c = np.asarray([v for v in s["costs"] if v is not None and np.isfinite(v)], float)
+                a.plot(np.full(c.size, x + 0.08), c, ".", color=col, ms=2, alpha=0.5)
+            a.annotate(f"{s['rollouts_with_violations']}/{s['rollouts']}", (x, s["cost_max"]),
+                       textcoords="offset points", xytext=(0, 3), ha="center", fontsize=6, color=col)
+    a.set_xticks(range(len(names)))
+    a.set_xticklabels(names, fontsize=8, rotation=15)
+    a.set_yscale("log")
+    a.set_ylabel("held-out cost per rollout")
+    a.legend(fontsize=8)
+    a.set_title(title + ("; " if title else "") + "mean ± std, min–max, rollouts violating / held-out", fontsize=8)
+    _save(fig, path)

@@ -9,13 +9,21 @@ the equations and every assumption). All share these pieces:
   qdd_r by one jvp (no acceleration);  the regressor Y(q, qd, qd_r, qdd_r).
 
 * FTSMC    qd_r = qd_d - Ka sig^r(e) - Kb sig^p_delta(e),  s = qd - qd_r,
-           tau = Y theta_nom - Lambda (Kc s + k sig^sigma(s) + k sat(s/delta)).
+           tau = Y theta_m - S (Kc s + k sig^sigma(s) + k sat(s/delta)).
 * FTSMPPC  the same surface on the transformed error zeta (this paper's PPF and transform):
            qd_r = qd_d - alpha e - (K1 sig^r(zeta) + K2 sig^p_delta(zeta))/beta,
-           tau = Y theta_nom - Lambda (K0 sigma + k sig^sigma(sigma) + k sat(sigma/delta)).
-* GCLFTC   FTSMC's surface; composite learning with fixed-time rates:
-           theta' = Gamma [ c (k1 + k2 V_eps) Theta^T Gamma eps - Y^T s ] (implicit step as NCLPTC),
-           tau = Y theta_hat - (k1 + k2 V_s + k0) Lambda s.
+           tau = Y theta_m - S (K0 sigma + k sig^sigma(sigma) + k sat(sigma/delta)).
+           theta_m: the nominal model (`model = "nominal"`) or 0 (`"none"`); S: the gain
+           scaling (`gain_scaling`): the nominal inertia Lambda ("Lambda", the default: gains
+           as rates, which carry over to any arm) or 1 ("none": gains as torques per unit of
+           s, as the paper lists them; the paper's cases set it).
+* GCLFTC   FTSMC's surface; composite learning with fixed-time rates (`rates = "fixed_time"`,
+           alpha in (0, 1) < 1 < beta):
+           tau = Y theta_hat - S (k0 s + k1 sig^alpha_delta(s) + k2 sig^beta(s)),
+           data-term rate c_eps (k1 V_eps^((alpha-1)/2) + k2 V_eps^((beta-1)/2)) on Theta^T Gamma eps
+           (V' <= -a V^((1+alpha)/2) - b V^((1+beta)/2): fixed time); the earlier rates
+           linear in V (`rates = "linear"`): tau = Y theta_hat - (min(k1 + k2 V_s, cap/dt) + k0) S s,
+           data-term rate c_eps (k1 + k2 V_eps). Implicit data step as NCLPTC's; S = Lambda by default.
 * Slotine-Li   qd_r = qd_d - Lambda_e e, s = qd - qd_r, tau = Y theta_hat - KD Lambda s,
                theta' = -Gamma Y^T s.
 * Composite learning (Pan & Yu)  Slotine-Li + kappa (N_bar - Theta_bar theta_hat) in the
@@ -23,7 +31,9 @@ the equations and every assumption). All share these pieces:
                implicit step in the data term.
 
 theta_nom is the nominal parameter vector (order of magnitude) that model-based baselines
-use as their fixed model; Lambda is the nominal diagonal inertia shared with NCLPTC.
+use as their fixed model; Lambda is the nominal diagonal inertia shared with NCLPTC. Every
+mechanism that the papers do not state (the nominal model, the scaling, GCLFTC's damping
+floor, cap and stiff data-term gain) is a named field of the controller's own table.
 """
 from __future__ import annotations
 
@@ -125,8 +135,8 @@ class FTSMCGains(NamedTuple):
     Ka: jax.Array
     Kb: jax.Array
     Kc: jax.Array
-    Lambda: jax.Array
-    theta_nom: jax.Array
+    S: jax.Array          # (n,) gain scaling: ones (gain_scaling "none") or Lambda
+    theta_nom: jax.Array  # (p,) the fixed model (zeros with model = "none")
     tau_max: jax.Array
 
 
@@ -154,7 +164,7 @@ class FTSMC:
         s = qd - qd_r
         Y = self.arm.regressor(q, qd, qd_r, qdd_r)
         fb = g.Kc * s + g.k * sig(s, g.sigma) + g.k * sat(s / g.delta)
-        tau = jnp.clip(Y @ g.theta_nom - g.Lambda * fb, -g.tau_max, g.tau_max)
+        tau = jnp.clip(Y @ g.theta_nom - g.S * fb, -g.tau_max, g.tau_max)
         return tau, st, StepInfo(g.theta_nom, jnp.zeros((), q.dtype), jnp.asarray(jnp.inf, q.dtype))
 
 
@@ -169,7 +179,7 @@ class FTSMPPCGains(NamedTuple):
     K0: jax.Array
     K1: jax.Array
     K2: jax.Array
-    Lambda: jax.Array
+    S: jax.Array          # (n,) gain scaling, as FTSMCGains.S
     theta_nom: jax.Array
     tau_max: jax.Array
     recovery_fraction: jax.Array  # the shared [ppf] recovery policy (as NCLPTC's)
@@ -215,7 +225,7 @@ class FTSMPPC:
         sg = qd - qd_r
         Y = self.arm.regressor(q, qd, qd_r, qdd_r)
         fb = g.K0 * sg + g.k * sig(sg, g.sigma) + g.k * sat(sg / g.delta)
-        tau = jnp.clip(Y @ g.theta_nom - g.Lambda * fb, -g.tau_max, g.tau_max)
+        tau = jnp.clip(Y @ g.theta_nom - g.S * fb, -g.tau_max, g.tau_max)
         return tau, st, StepInfo(g.theta_nom, jnp.zeros((), q.dtype), jnp.asarray(jnp.inf, q.dtype))
 
 
@@ -229,8 +239,11 @@ class GCLFTCGains(NamedTuple):
     k1: jax.Array
     k2: jax.Array
     k0: jax.Array
+    alpha: jax.Array      # fixed-time powers alpha < 1 < beta (rates "fixed_time")
+    beta: jax.Array
     Gamma_s: jax.Array
-    Lambda: jax.Array
+    S: jax.Array          # (n,) gain scaling: Lambda (default) or ones
+    v_floor: jax.Array    # floor of V_eps under its negative power
     kappa_cap: jax.Array
     eps_gain: jax.Array
     theta_hat0: jax.Array
@@ -240,6 +253,10 @@ class GCLFTCGains(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class GCLFTC(_CompositeData):
+    """rates: 'fixed_time' (fractional powers, the family's statement) or 'linear' (the
+    earlier reconstruction, rates k1 + k2 V)."""
+
+    rates: str = "fixed_time"
     name: str = "gclftc"
     learns: bool = True
 
@@ -255,12 +272,22 @@ class GCLFTC(_CompositeData):
         filt, exc = _cl_data(self, g.learn, st, t, q, qd)
         eps = exc.N_bar - exc.Theta_bar @ st.theta_hat
         V = 0.5 * jnp.sum(eps**2 / g.learn.Gamma)
-        c = self.dt * g.eps_gain * (g.k1 + g.k2 * V)
+        if self.rates == "fixed_time":
+            # V^((alpha-1)/2) -> inf as V -> 0: floored (double-where: finite value and gradient);
+            # the implicit step is stable for any rate, a huge one is a least-squares reset
+            Vf = jnp.where(V > g.v_floor, V, g.v_floor)
+            rate = g.k1 * Vf ** (0.5 * (g.alpha - 1.0)) + g.k2 * Vf ** (0.5 * (g.beta - 1.0))
+        else:
+            rate = g.k1 + g.k2 * V
+        c = self.dt * g.eps_gain * rate
         b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
         theta = learning.project(g.learn, _implicit_data_step(self, g.learn.Gamma, b, exc, c, True))
-        Vs = 0.5 * s**2 / g.Gamma_s
-        kap = jnp.minimum(g.k1 + g.k2 * Vs, g.kappa_cap / self.dt) + g.k0
-        tau = jnp.clip(Y @ theta - kap * g.Lambda * s, -g.tau_max, g.tau_max)
+        if self.rates == "fixed_time":
+            fb = g.k0 * s + g.k1 * sig_smooth(s, g.alpha, g.delta) + g.k2 * sig(s, g.beta)
+        else:
+            Vs = 0.5 * s**2 / g.Gamma_s
+            fb = (jnp.minimum(g.k1 + g.k2 * Vs, g.kappa_cap / self.dt) + g.k0) * s
+        tau = jnp.clip(Y @ theta - g.S * fb, -g.tau_max, g.tau_max)
         filt = learning.filter_commit(filt, tau)
         return tau, CLState(theta, filt, exc), StepInfo(theta, exc.lam_bar, exc.ie_time)
 
@@ -323,12 +350,31 @@ FTSMC_SECTION = {
     "Kb": Field("vec_n", 2.0, GAIN, "gain of sig^p(e) in the surface"),
     "Kc": Field("vec_n", 6.0, GAIN, "linear gain of the reaching law"),
 }
+# CHOICES the papers do not state, shared by FTSMC and FTSMPPC (docs/baselines.md)
+_MODEL_FIELDS = {
+    "gain_scaling": Field("str", "Lambda", ("none", "Lambda"),
+                          "reaching-law gains times the nominal inertia Lambda (rates, any arm) or as torques per unit ('none')"),
+    "model": Field("str", "nominal", ("nominal", "none"),
+                   "feed-forward Y theta_nom of the fixed nominal model, or none (model-free)"),
+}
+FTSMC_SECTION.update(_MODEL_FIELDS)
+
+
+def _scaling(ctx, g):
+    """S of the reaching law: ones, or the nominal inertia Lambda."""
+    return ctx.Lambda if g["gain_scaling"] == "Lambda" else ctx.f(np.ones(ctx.n))
+
+
+def _model(ctx, g):
+    """The fixed model of FTSMC / FTSMPPC: the nominal parameters, or zeros."""
+    th = _nominal(ctx)
+    return th if g["model"] == "nominal" else jnp.zeros_like(th)
 
 
 def _build_ftsmc(ctx, g):
     f = ctx.f
     gains = FTSMCGains(p=f(g["p"]), r=f(g["r"]), k=f(g["k"]), delta=f(g["delta"]), sigma=f(g["sigma"]),
-                       Ka=f(g["Ka"]), Kb=f(g["Kb"]), Kc=f(g["Kc"]), Lambda=ctx.Lambda, theta_nom=_nominal(ctx),
+                       Ka=f(g["Ka"]), Kb=f(g["Kb"]), Kc=f(g["Kc"]), S=_scaling(ctx, g), theta_nom=_model(ctx, g),
                        tau_max=ctx.tau_max)
     return FTSMC(ctx.arm, ctx.dt), gains
 
@@ -342,14 +388,15 @@ FTSMPPC_SECTION = {
     "K0": Field("vec_n", 3.0, GAIN, "linear gain of the reaching law"),
     "K1": Field("vec_n", 0.003, GAIN, "gain of sig^r(zeta) in the surface"),
     "K2": Field("vec_n", 0.2, GAIN, "gain of sig^p(zeta) in the surface"),
+    **_MODEL_FIELDS,
 }
 
 
 def _build_ftsmppc(ctx, g):
     f = ctx.f
     gains = FTSMPPCGains(ppf=ctx.ppf, p=f(g["p"]), r=f(g["r"]), k=f(g["k"]), delta=f(g["delta"]),
-                         sigma=f(g["sigma"]), K0=f(g["K0"]), K1=f(g["K1"]), K2=f(g["K2"]), Lambda=ctx.Lambda,
-                         theta_nom=_nominal(ctx), tau_max=ctx.tau_max,
+                         sigma=f(g["sigma"]), K0=f(g["K0"]), K1=f(g["K1"]), K2=f(g["K2"]), S=_scaling(ctx, g),
+                         theta_nom=_model(ctx, g), tau_max=ctx.tau_max,
                          recovery_fraction=f(ctx.cfg["ppf"]["recovery_fraction"]))
     return FTSMPPC(ctx.arm, ctx.dt, recovery=ctx.cfg["ppf"]["recovery"]), gains
 
@@ -357,15 +404,22 @@ def _build_ftsmppc(ctx, g):
 GCLFTC_SECTION = {
     "p": Field("float", 0.7, UNIT_OPEN, "fractional power p < 1 of the surface"),
     "r": Field("float", 2.3, ABOVE_ONE, "power r > 1 of the surface"),
-    "delta": Field("float", 0.03, POS, "boundary layer of sig^p in the surface"),
+    "delta": Field("float", 0.03, POS, "boundary layer of sig^p in the surface and of sig^alpha in the reaching law"),
     "Ka": Field("vec_n", 3.0, GAIN, "gain of sig^r(e) in the surface"),
     "Kb": Field("vec_n", 2.0, GAIN, "gain of sig^p(e) in the surface"),
-    "k1": Field("float", 5.0, GAIN, "constant rate of the learning and feedback gains"),
-    "k2": Field("float", 5.0, GAIN, "rate per unit of V of the learning and feedback gains"),
-    "eps_gain": Field("float", 1e9, STIFF, "multiplier of the prediction-error term (implicit step)"),
-    "k0": Field("vec_n", 100.0, GAIN0, "damping floor [1/s] (as NCLPTC's, its own value)"),
+    "rates": Field("str", "fixed_time", ("fixed_time", "linear"),
+                   "fractional powers alpha < 1 < beta (fixed time) or the earlier rates linear in V"),
+    "alpha": Field("float", 0.5, UNIT_OPEN, "fixed-time power alpha < 1 (rates fixed_time)"),
+    "beta": Field("float", 1.5, ABOVE_ONE, "fixed-time power beta > 1 (rates fixed_time)"),
+    "k1": Field("float", 5.0, GAIN, "rate of the alpha term (fixed_time) or constant rate (linear)"),
+    "k2": Field("float", 5.0, GAIN, "rate of the beta term (fixed_time) or rate per unit of V (linear)"),
+    "eps_gain": Field("float", 1e9, STIFF, "CHOICE borrowed from NCLPTC: multiplier of the data term (implicit step)"),
+    "v_floor": Field("float", 1e-20, POS, "floor of V_eps under the power (alpha - 1)/2 < 0"),
+    "gain_scaling": Field("str", "Lambda", ("none", "Lambda"),
+                          "feedback gains as rates times the nominal inertia ('Lambda') or as torques per unit ('none')"),
+    "k0": Field("vec_n", 100.0, GAIN0, "CHOICE borrowed from NCLPTC: damping floor [1/s] (0: off)"),
     "k0_dt_max": Field("float", 0.1, rng(0.0, 2.0, True), "k0 is used as min(k0, k0_dt_max / run.dt)"),
-    "kappa_cap": Field("float", 0.5, rng(0.0, 2.0, True), "cap of (k1 + k2 V_s) dt"),
+    "kappa_cap": Field("float", 0.5, rng(0.0, 2.0, True), "cap of (k1 + k2 V_s) dt (rates linear only)"),
 }
 
 
@@ -373,10 +427,11 @@ def _build_gclftc(ctx, g):
     f = ctx.f
     gains = GCLFTCGains(p=f(g["p"]), r=f(g["r"]), delta=f(g["delta"]), Ka=f(g["Ka"]), Kb=f(g["Kb"]),
                         k1=f(g["k1"]), k2=f(g["k2"]), k0=f(damping_floor(g["k0"], g["k0_dt_max"], ctx.dt, ctx.n)),
-                        Gamma_s=f(np.ones(ctx.n)), Lambda=ctx.Lambda, kappa_cap=f(g["kappa_cap"]),
+                        alpha=f(g["alpha"]), beta=f(g["beta"]), Gamma_s=f(np.ones(ctx.n)), S=_scaling(ctx, g),
+                        v_floor=f(g["v_floor"]), kappa_cap=f(g["kappa_cap"]),
                         eps_gain=f(g["eps_gain"]), theta_hat0=ctx.theta_hat0, tau_max=ctx.tau_max,
                         learn=learning_gains(ctx))
-    return GCLFTC(ctx.arm, ctx.dt, **window_options(ctx)), gains
+    return GCLFTC(ctx.arm, ctx.dt, rates=g["rates"], **window_options(ctx)), gains
 
 
 def _slotine_section(composite: bool):
@@ -405,7 +460,7 @@ registry.register(registry.ControllerEntry(
     name="ftsmppc", summary="FTSMC on the transformed error of the PPF (reconstruction of [37])",
     section=FTSMPPC_SECTION, build=_build_ftsmppc, tuning=registry.MultiplierTuning(("k", "K0", "K1", "K2"))))
 registry.register(registry.ControllerEntry(
-    name="gclftc", summary="composite learning with rates in V (reconstruction of [19])",
+    name="gclftc", summary="composite learning with fixed-time rates (reconstruction of [19])",
     section=GCLFTC_SECTION, build=_build_gclftc, tuning=registry.MultiplierTuning(("Ka", "Kb", "k1", "k2")),
     uses_learning=True))
 registry.register(registry.ControllerEntry(

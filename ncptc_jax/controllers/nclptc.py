@@ -290,10 +290,9 @@ class PredefinedTimeTuning:
         return float(jnp.min(om)), float(jnp.min(iota - 1.0))
 
     def write_config(self, raw, values, name, section):
-        n = len(raw["ppf"]["chi0"])
-        per = lambda v: v if isinstance(v, list) else [v] * n
-        raw["nclptc"].update(k=per(values["k"]), mu=per(values["mu"]), lam=per(values["lam"]),
-                             omega=per(values["omega"]), Tc=values["Tc"])
+        # k, mu, lam, omega are per-joint fields that also accept one number for every joint
+        raw["nclptc"].update(k=values["k"], mu=values["mu"], lam=values["lam"],
+                             omega=values["omega"], Tc=values["Tc"])
         raw["nclptc"].pop("omega_factor", None)
         raw["learning"]["Gamma"] = float(raw["learning"]["Gamma"]) * values["Gamma"]
         return raw

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ncptc_jax.app.figures import heldout_spread_figure
 from ncptc_jax.app.io import atomic_write_json, atomic_write_text
 from ncptc_jax.tune import loop, tuner
 
@@ -44,7 +45,8 @@ def _heldout_stats(met, spec):
             "cost_min": float(cf.min()) if cf.size else None, "cost_max": float(cf.max()) if cf.size else None,
             "diverged_rollouts": int((~finite).sum()), "rollouts_with_violations": int((v > 0).sum()),
             "violation_steps": int(v.sum()), "rollouts": int(c.size),
-            "tau_peak": float(np.nanmax(np.asarray(met.tau_peak)))}
+            "tau_peak": float(np.nanmax(np.asarray(met.tau_peak))),
+            "costs": [float(x) if np.isfinite(x) else None for x in c]}  # every held-out rollout (the figure's dots)
 
 
 def tune_one(cfg, name, budget, ckpt, progress=True):
@@ -125,6 +127,7 @@ def compare_tuned(cfg, out: Path, budget: int | None = None, names=None, resume=
         atomic_write_text(out / f"tuned_{name}.toml", loop.to_toml(loop.tuned_config(cfg["_raw"], u, spec, name)))
         atomic_write_json(path, doc)
         atomic_write_text(out / "comparison_tuned.md", markdown(doc["controllers"], budget))
+        heldout_spread_figure(doc["controllers"], out / "figures" / "heldout_spread.png", title=str(cfg.get("_path", "")))
         p, t = entry["paper"], entry["tuned"]
         print(f"  {name:20s} held-out cost {_fmt(p['cost_mean'])} -> {_fmt(t['cost_mean'])} "
               f"(violating rollouts {p['rollouts_with_violations']} -> {t['rollouts_with_violations']}), "

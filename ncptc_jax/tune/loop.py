@@ -78,7 +78,8 @@ def tuned_config(raw, u, spec, name="nclptc"):
     lim = np.asarray(raw.get("tuning", {}).get("tau_max", np.inf), np.float64)
     if np.all(np.isfinite(lim)):  # the tuned gains were found under this torque limit: keep it
         old = np.asarray(raw["controller"].get("tau_max", np.inf), np.float64)
-        raw["controller"]["tau_max"] = np.broadcast_to(np.minimum(lim, old), (len(raw["initial"]["e0"]),)).tolist()
+        new = np.minimum(lim, old)  # a number or a per-joint list, as either was written
+        raw["controller"]["tau_max"] = float(new) if new.ndim == 0 else new.tolist()
     tuner.tuning_map(name).write_config(raw, c, name, config.SCHEMA[name])
     raw.pop("tuning", None)
     return raw
@@ -197,6 +198,16 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
     cma = cma_es_search(cost_tr, cost_ho, u0, n_eval, tc, ckpt, progress,
                         cost_many=None if chunk == 1 else cost_many)
     fin = _fin
+    # the gains written to tuned.toml: tuning.select = "best" takes the method with the lowest
+    # *training* cost (the held-out batch never selects), "gradient" the gradient tuner's
+    cands_sel = {"gradient": (final_tr, u), "random": (best_c, best_u), "cma_es": (cma["train"], cma["u"])}
+    if tc["select"] == "gradient":
+        sel = "gradient"
+    else:
+        sel = min(cands_sel, key=lambda m: cands_sel[m][0] if cands_sel[m][0] is not None and np.isfinite(cands_sel[m][0])
+                  else np.inf)
+    u_sel = cands_sel[sel][1]
+    sel_ho, sel_met = (ho_final, ho_met) if sel == "gradient" else cost_ho(u_sel)
     result = {
         "history": history, "train_initial_cost": fin(init_tr), "train_final_cost": fin(final_tr),
         "heldout_initial_cost": fin(ho_init), "heldout_final_cost": fin(ho_final),
@@ -223,9 +234,17 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
                                                       if "rollouts" in h],
                    "random": [[0, fin(ho_start)]] + bb["curve"], "cma_es": [[0, fin(ho_start)]] + cma["curve"]},
         "controller": name,
-        "final_gains": {k: tuner.as_number(x) for k, x in tuner.constrained(u, spec, name).items()},
+        "gradient_gains": {k: tuner.as_number(x) for k, x in tuner.constrained(u, spec, name).items()},
+        # what tuned.toml holds (tuning.select): the method, its costs and its gains
+        "selected_method": sel,
+        "selected": {"method": sel, "train_cost": fin(cands_sel[sel][0]), "heldout_cost": fin(sel_ho),
+                     "heldout_ppb_violations": int(np.sum(np.asarray(sel_met.violations))),
+                     "heldout_tau_peak": float(np.max(np.asarray(sel_met.tau_peak))),
+                     "heldout_reduction": (None if not (np.isfinite(float(sel_ho)) and ho_init > 0)
+                                           else 1.0 - float(sel_ho) / ho_init)},
+        "final_gains": {k: tuner.as_number(x) for k, x in tuner.constrained(u_sel, spec, name).items()},
     }
-    atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u, spec, name)))
+    atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u_sel, spec, name)))
     from ncptc_jax.app.figures import tuning_curves_figure
 
     tuning_curves_figure(result["curves"], out / "figures" / "tuning_curves.png", title=f"{name}, {cfg.get('_path', '')}")
@@ -320,5 +339,7 @@ def main(args):
     print(f"train {res['train_initial_cost']} -> {res['train_final_cost']}; held-out "
           f"{res['heldout_initial_cost']} -> {res['heldout_final_cost']} "
           f"(random search at equal budget: {res['blackbox']['heldout_cost']}; CMA-ES: {res['cma_es']['heldout_cost']}); "
-          f"held-out violations {res['heldout_ppb_violations']} -> {args.out}/tuning.json")
+          f"held-out violations {res['heldout_ppb_violations']}; tuned.toml: {res['selected_method']} "
+          f"(held-out {res['selected']['heldout_cost']}, violations {res['selected']['heldout_ppb_violations']}) "
+          f"-> {args.out}/tuning.json")
     return 0
