@@ -147,6 +147,22 @@ def test_per_joint_tune_writes_per_joint_gains_and_the_torque_limit(tmp_path):
     np.testing.assert_allclose(tuned["nclptc"]["k"], res["final_gains"]["k"], rtol=1e-12)
     assert tuned["controller"]["tau_max"] == [20.0, 7.0] and "tuning" not in tuned
     validate(tuned)
+    # tuned.toml holds the method with the lowest training cost (tuning.select = "best")
+    train = {"gradient": res["train_final_cost"], "random": res["blackbox"]["train_cost"],
+             "cma_es": res["cma_es"]["train_cost"]}
+    train = {m: (np.inf if c is None else c) for m, c in train.items()}
+    assert res["selected_method"] == min(train, key=train.get)
+    assert res["selected"]["train_cost"] == pytest.approx(train[res["selected_method"]], rel=1e-12)
+    sel_gains = {"gradient": res["gradient_gains"], "random": res["blackbox"]["gains"],
+                 "cma_es": res["cma_es"]["gains"]}[res["selected_method"]]
+    np.testing.assert_allclose(res["final_gains"]["k"], sel_gains["k"], rtol=1e-12)
+    # and select = "gradient" the gradient tuner's (resumed: the loop and black boxes are done)
+    cfg["tuning"]["select"] = "gradient"
+    res2 = loop.run_tuning(cfg, tmp_path, resume=True, progress=False)
+    assert res2["selected_method"] == "gradient" and res2["history"] == res["history"]
+    np.testing.assert_allclose(res2["final_gains"]["k"], res["gradient_gains"]["k"], rtol=1e-12)
+    tuned2 = tomllib.loads((tmp_path / "tuned.toml").read_text())
+    np.testing.assert_allclose(tuned2["nclptc"]["k"], res["gradient_gains"]["k"], rtol=1e-12)
 
 
 BASELINES = ["ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning"]
