@@ -32,11 +32,12 @@ def _state(name, cfg):
     return b, ctrl, g, st, p
 
 
-def _expected_scaling_and_model(cfg, name, b):
+def _expected_scaling_and_model(cfg, name):
     """S and the fixed model as the config states them, from the config (not from the gains):
     gain_scaling 'none' -> ones, 'Lambda' -> controller.Lambda; model 'none' -> zeros."""
     sec = cfg[name]
-    S = np.asarray(cfg["controller"]["Lambda"]) if sec["gain_scaling"] == "Lambda" else np.ones(2)
+    Lam = np.asarray(cfg["controller"]["Lambda"])
+    S = Lam if sec["gain_scaling"] == "Lambda" else np.ones_like(Lam)
     return S, sec["model"]
 
 
@@ -44,7 +45,7 @@ def _expected_scaling_and_model(cfg, name, b):
 def test_ftsmc_law_matches_equations(scaling, model):
     cfg = short_config(**{"run.dtype": "float64", "ftsmc.gain_scaling": scaling, "ftsmc.model": model})
     b, ctrl, g, st, p = _state("ftsmc", cfg)
-    S, mdl = _expected_scaling_and_model(cfg, "ftsmc", b)
+    S, mdl = _expected_scaling_and_model(cfg, "ftsmc")
     if mdl == "none":
         assert np.all(np.asarray(g.theta_nom) == 0)
     else:  # one significant figure of every true parameter (docs/baselines.md)
@@ -115,7 +116,7 @@ def test_ftsmppc_law_matches_equations(scaling):
 
     cfg = short_config(**{"run.dtype": "float64", "ftsmppc.gain_scaling": scaling})
     b, ctrl, g, st, p = _state("ftsmppc", cfg)
-    S, _ = _expected_scaling_and_model(cfg, "ftsmppc", b)
+    S, _ = _expected_scaling_and_model(cfg, "ftsmppc")
     t = jnp.asarray(0.15)
     q_d, _, _ = references.derivatives(p.ref, t)
     q, qd = q_d + jnp.array([0.05, -0.01]), jnp.array([0.2, -0.1])

@@ -199,15 +199,18 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
                         cost_many=None if chunk == 1 else cost_many)
     fin = _fin
     # the gains written to tuned.toml: tuning.select = "best" takes the method with the lowest
-    # *training* cost (the held-out batch never selects), "gradient" the gradient tuner's
-    cands_sel = {"gradient": (final_tr, u), "random": (best_c, best_u), "cma_es": (cma["train"], cma["u"])}
-    if tc["select"] == "gradient":
-        sel = "gradient"
-    else:
-        sel = min(cands_sel, key=lambda m: cands_sel[m][0] if cands_sel[m][0] is not None and np.isfinite(cands_sel[m][0])
-                  else np.inf)
-    u_sel = cands_sel[sel][1]
-    sel_ho, sel_met = (ho_final, ho_met) if sel == "gradient" else cost_ho(u_sel)
+    # *training* cost (the held-out batch never selects), "gradient" the gradient tuner's;
+    # each method's held-out figures were computed above (none is evaluated again)
+    summary = {
+        "gradient": (final_tr, u, fin(ho_final), int(np.sum(np.asarray(ho_met.violations))),
+                     float(np.max(np.asarray(ho_met.tau_peak)))),
+        "random": (best_c, best_u, fin(bb_ho), int(np.sum(np.asarray(bb_met.violations))),
+                   float(np.max(np.asarray(bb_met.tau_peak)))),
+        "cma_es": (cma["train"], cma["u"], cma["heldout"], cma["heldout_ppb_violations"], cma["heldout_tau_peak"]),
+    }
+    finite_train = lambda m: summary[m][0] if summary[m][0] is not None and np.isfinite(summary[m][0]) else np.inf
+    sel = "gradient" if tc["select"] == "gradient" else min(summary, key=finite_train)
+    sel_train, u_sel, sel_ho, sel_viol, sel_peak = summary[sel]
     result = {
         "history": history, "train_initial_cost": fin(init_tr), "train_final_cost": fin(final_tr),
         "heldout_initial_cost": fin(ho_init), "heldout_final_cost": fin(ho_final),
@@ -237,11 +240,9 @@ def run_tuning(cfg, out: Path, resume=False, iters=None, progress=True):
         "gradient_gains": {k: tuner.as_number(x) for k, x in tuner.constrained(u, spec, name).items()},
         # what tuned.toml holds (tuning.select): the method, its costs and its gains
         "selected_method": sel,
-        "selected": {"method": sel, "train_cost": fin(cands_sel[sel][0]), "heldout_cost": fin(sel_ho),
-                     "heldout_ppb_violations": int(np.sum(np.asarray(sel_met.violations))),
-                     "heldout_tau_peak": float(np.max(np.asarray(sel_met.tau_peak))),
-                     "heldout_reduction": (None if not (np.isfinite(float(sel_ho)) and ho_init > 0)
-                                           else 1.0 - float(sel_ho) / ho_init)},
+        "selected": {"method": sel, "train_cost": fin(sel_train), "heldout_cost": sel_ho,
+                     "heldout_ppb_violations": sel_viol, "heldout_tau_peak": sel_peak,
+                     "heldout_reduction": None if sel_ho is None or not ho_init > 0 else 1.0 - sel_ho / ho_init},
         "final_gains": {k: tuner.as_number(x) for k, x in tuner.constrained(u_sel, spec, name).items()},
     }
     atomic_write_text(out / "tuned.toml", to_toml(tuned_config(cfg["_raw"], u_sel, spec, name)))
