@@ -86,13 +86,18 @@ def test_violation_reported_not_nan():
 
 
 def test_closed_form_and_mjx_plants_agree():
-    """The 2-link arm in closed form (RK4) and as MJCF stepped by mjx.step (RK4)."""
+    """The 2-link arm in closed form (RK4) and as MJCF stepped by MJX (RK4): with the
+    library's RK4 around mjx.forward (the default) and with mjx.step itself."""
     c1 = short_config(horizon=0.3, **{"run.dtype": "float64"})
     c2 = short_config(horizon=0.3, **{"run.dtype": "float64", "plant.kind": "mjx"})
+    c3 = short_config(horizon=0.3, **{"run.dtype": "float64", "plant.kind": "mjx", "plant.mjx_rk4": "mjx"})
     _, t1, _ = simulate(c1)
-    _, t2, _ = simulate(c2)
+    b2, t2, _ = simulate(c2)
+    b3, t3, _ = simulate(c3)
+    assert (b2.scenario.plant.rk4, b3.scenario.plant.rk4) == ("scan", "mjx")
     np.testing.assert_allclose(t2.record.q, t1.record.q, atol=1e-12)
     np.testing.assert_allclose(t2.record.tau, t1.record.tau, atol=1e-9)
+    np.testing.assert_allclose(t3.record.q, t2.record.q, atol=1e-13)
 
 
 def test_sharded_batch_matches_single_device():

@@ -51,6 +51,9 @@ COMMON: dict[str, dict[str, tuple]] = {
     "plant": {
         "kind": ("str", "closed_form", ("closed_form", "mjx")),
         "integrator": ("str", "rk4", ("rk4", "euler")),
+        # MJX plant: "scan" = the library's RK4 around mjx.forward (one copy of the forward
+        # dynamics in the compiled step, plants.rk4_scan); "mjx" = mjx.step (four copies)
+        "mjx_rk4": ("str", "scan", ("scan", "mjx")),
     },
     "initial": {
         "e0": ("vec_n", REQUIRED, None),

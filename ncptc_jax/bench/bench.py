@@ -91,10 +91,15 @@ def loop_case(name, plant, batches, steps, shard=False, unroll=1, sink=None, **o
     return rows
 
 
-def bare_mjx(name, batches, steps):
+def bare_mjx(name, batches, steps, stepper="mjx"):
+    """Bare physics, vmapped over the batch: `mjx.step` ("mjx") or the library's RK4 around
+    mjx.forward ("scan", plants.rk4_scan), on the same model."""
     from mujoco import mjx
 
+    from ncptc_jax.models import plants
     from ncptc_jax.models.mjcf import mj_model_for
+
+    stepf = mjx.step if stepper == "mjx" else plants.rk4_scan
 
     cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
     b = build.build(cfg)
@@ -106,7 +111,7 @@ def bare_mjx(name, batches, steps):
     @jax.jit
     def run(d):
         def body(d, _):
-            return jax.vmap(lambda dd: mjx.step(mx, dd))(d), None
+            return jax.vmap(lambda dd: stepf(mx, dd))(d), None
         return jax.lax.scan(body, d, None, length=steps)[0].qpos
 
     rows = []
@@ -114,7 +119,8 @@ def bare_mjx(name, batches, steps):
         d = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (bs,) + x.shape), d0)
         first, best = _time(run, d)
         rows.append({"batch": bs, "steps": steps, "env_steps_per_s": bs * steps / best, "run_s": best})
-        print(f"  bare mjx.step {name} batch {bs:6d}: {bs * steps / best:12.4g} env-steps/s", flush=True)
+        print(f"  bare {'mjx.step' if stepper == 'mjx' else 'rk4_scan'} {name} batch {bs:6d}: "
+              f"{bs * steps / best:12.4g} env-steps/s", flush=True)
     del b
     return rows
 
@@ -255,6 +261,13 @@ def nlink_part(quick):
                     "control_step_p50_us": st["p50_us"], "control_step_p99_us": st["p99_us"],
                     "control_step_p999_us": st["p999_us"], "control_step_max_us": st["max_us"],
                     "control_step_compile_s": rt.compile_s})
+        if name == "panda":  # and the 7-joint real-time config (refresh = "block", no lambda_min monitor)
+            rt = realtime.RealTimeController(config.load(shipped_config("panda_realtime"))).configure()
+            realtime.run_loop(rt, 0.5 if quick else 3.0, paced=False)
+            st = rt.stats()
+            row.update({"control_step_realtime_config": "panda_realtime",
+                        "control_step_realtime_p50_us": st["p50_us"], "control_step_realtime_p99_us": st["p99_us"],
+                        "control_step_realtime_p999_us": st["p999_us"]})
         # compile time of a (short) rollout of the config, MJX plant for the n-link arms
         cfg = _cfg(cfg_name, 20)
         b = build.build(cfg)
@@ -363,6 +376,19 @@ def main(args):
         res["bare_mjx_6joint"] = bare_mjx("vp6242_tracking", b6, s6)
         res["mjx_6joint_loop_over_bare"] = {r["batch"]: r["env_steps_per_s"] / bb["env_steps_per_s"]
                                             for r, bb in zip(res["mjx_6joint"], res["bare_mjx_6joint"])}
+        save()
+        # the physics alone with the loop's own stepper (plant.mjx_rk4 = "scan"), and the loop
+        # stepped by mjx.step ("mjx"): like-for-like ratios beside the one against mjx.step
+        res["bare_rk4_scan_6joint"] = bare_mjx("vp6242_tracking", b6, s6, stepper="scan")
+        res["mjx_6joint_loop_over_bare_rk4_scan"] = {
+            r["batch"]: r["env_steps_per_s"] / bb["env_steps_per_s"]
+            for r, bb in zip(res["mjx_6joint"], res["bare_rk4_scan_6joint"])}
+        save()
+        res["mjx_6joint_mjx_step"] = loop_case("vp6242_tracking", "mjx", b6, s6, sink=sink("mjx_6joint_mjx_step"),
+                                               **{**over, "plant.mjx_rk4": "mjx"})
+        res["mjx_6joint_mjx_step_loop_over_bare"] = {
+            r["batch"]: r["env_steps_per_s"] / bb["env_steps_per_s"]
+            for r, bb in zip(res["mjx_6joint_mjx_step"], res["bare_mjx_6joint"])}
         res["c_mj_step_6joint_steps_per_s"] = c_mj_step("vp6242_tracking", 20000)
         save()
     if "nlink" in parts:

@@ -3,7 +3,9 @@
 `mjx_plant(arm, cfg, phys, dtype)` builds an MJX model of the configured arm (for the
 2-link arm, the MJCF twin of the closed form, `two_link.mjcf`), with the control period as
 its timestep and RK4 as integrator, contacts and constraints disabled (MJX's constraint
-solver is not reverse-differentiable once a model has constraint rows), `impl='jax'`.
+solver is not reverse-differentiable once a model has constraint rows), `impl='jax'`;
+stepped by the library's RK4 around `mjx.forward` (`plant.mjx_rk4 = "scan"`, plants.rk4_scan)
+or by `mjx.step` (`"mjx"`).
 """
 from __future__ import annotations
 
@@ -35,4 +37,13 @@ def mjx_plant(arm, cfg, phys, dtype):
     d = mjx.make_data(mx)
     xml = two_link.mjcf(phys) if cfg["arm"]["kind"] == "two_link" else arm.xml
     key = ("mjx", xml, float(m.opt.timestep), int(m.opt.integrator), int(m.opt.disableflags))
-    return plants.MJXPlant(template=d, dtype=dtype, model=mx, key=key), plants.mjx_params(mx)
+    rk4 = cfg["plant"].get("mjx_rk4", "scan")
+    if rk4 == "scan" and not rk4_scan_applies(m):
+        rk4 = "mjx"  # free or ball joints, or activations: mjx.step's own RK4
+    return plants.MJXPlant(template=d, dtype=dtype, model=mx, key=key, rk4=rk4), plants.mjx_params(mx)
+
+
+def rk4_scan_applies(m: mujoco.MjModel) -> bool:
+    """plants.rk4_scan integrates qpos += dt qvel: hinge and slide joints only, no activations."""
+    hinge_slide = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+    return m.na == 0 and m.nq == m.nv and all(int(t) in hinge_slide for t in m.jnt_type)

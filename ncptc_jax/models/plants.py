@@ -61,6 +61,14 @@ class ClosedFormPlant:
         return RigidState(q, qd)
 
 
+class MJXState(NamedTuple):
+    """State of the MJX plant between steps: qpos (nq,), qvel (nv,), time ()."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    time: jax.Array
+
+
 class MJXParams(NamedTuple):
     """The traced part of the MJX plant: what a payload change scales (body masses
     (nbody,), body inertias (nbody, 3), joint damping (nv,)). The rest of the mjx.Model is
@@ -88,32 +96,82 @@ class MJXPlant:
     # integrator, disabled constraints); plants with the same key are equal and hash alike,
     # so equal scenarios share one compiled executable. Empty: compared by identity.
     key: tuple = ()
+    # "scan": the library's RK4 (rk4_scan: one mjx.forward in a 4-stage lax.scan, the same
+    # arithmetic as mjx.step's RK4); "mjx": mjx.step itself (its stages unrolled: four
+    # copies of mjx.forward in the compiled step)
+    rk4: str = "scan"
 
     def __eq__(self, other):
         if self is other:
             return True
         return (isinstance(other, MJXPlant) and bool(self.key) and self.key == other.key
-                and self.dtype == other.dtype and self.name == other.name)
+                and self.dtype == other.dtype and self.name == other.name and self.rk4 == other.rk4)
 
     def __hash__(self):
-        return hash((self.key, self.dtype, self.name)) if self.key else id(self)
+        return hash((self.key, self.dtype, self.name, self.rk4)) if self.key else id(self)
 
     def init(self, params, q0, qd0):
-        d = self.template.replace(qpos=q0.astype(self.template.qpos.dtype),
-                                  qvel=qd0.astype(self.template.qvel.dtype))
-        return d
+        tp = self.template
+        return MJXState(q0.astype(tp.qpos.dtype), qd0.astype(tp.qvel.dtype), jnp.zeros((), tp.time.dtype))
 
-    def observe(self, d):
+    def observe(self, st):
         if self.dtype is None:
-            return d.qpos, d.qvel
-        return d.qpos.astype(self.dtype), d.qvel.astype(self.dtype)
+            return st.qpos, st.qvel
+        return st.qpos.astype(self.dtype), st.qvel.astype(self.dtype)
 
-    def step(self, params, d, tau, dt):
+    def step(self, params, st, tau, dt):
+        """One timestep from the state (qpos, qvel, time): the mjx.Data is the template
+        with these and qfrc_applied = tau, so nothing else is carried between steps (with
+        contacts, constraints and actuators off, mjx.step reads nothing else of the
+        previous Data) and XLA drops every quantity the accelerations do not need."""
         from mujoco import mjx
         model = params if self.model is None else self.model.replace(
             body_mass=params.body_mass, body_inertia=params.body_inertia, dof_damping=params.dof_damping)
-        d = d.replace(qfrc_applied=tau.astype(d.qfrc_applied.dtype))
-        return mjx.step(model, d)
+        tp = self.template
+        d = tp.replace(qpos=st.qpos, qvel=st.qvel, time=st.time, qfrc_applied=tau.astype(tp.qfrc_applied.dtype))
+        if self.rk4 == "scan":
+            d = rk4_scan(model, d)
+        elif self.rk4 == "mjx":
+            d = mjx.step(model, d)
+        else:
+            raise ValueError(f"rk4 must be 'scan' or 'mjx', got {self.rk4!r}")
+        return MJXState(d.qpos, d.qvel, d.time)
+
+
+_RK4 = ((0.0, 1.0 / 6.0), (0.5, 1.0 / 3.0), (0.5, 1.0 / 3.0), (1.0, 1.0 / 6.0))  # (a_i, b_i)
+
+
+def rk4_scan(model, d):
+    """One step of classical RK4 of an mjx.Model with hinge and slide joints only (qpos and
+    qvel of equal size, no activations), qfrc_applied held over the step: the four stages
+    are one `mjx.forward` in a `lax.scan` of length 4 (unroll 1), so the compiled step holds
+    one copy of the forward dynamics. mjx.step's RK4 (mujoco-mjx 3.17) evaluates the same
+    stages with the same arithmetic (stage i at qpos0 + dt (a_i kqvel), qvel0 + (a_i qacc) dt;
+    qpos1 = qpos0 + dt sum b_i kqvel_i, qvel1 = qvel0 + (sum b_i qacc_i) dt) but with its
+    first stage outside the scan and the other three unrolled: four copies of forward.
+    Tested against mjx.step and mj_step (tests/test_mjx_rk4.py); measured in the README
+    (n-link arms).
+
+    model: mjx.Model, d: mjx.Data -> d with qpos, qvel and time advanced by one timestep;
+    its other fields are d's (mjx.step would leave those of its last stage, which are not
+    the new state's either: call mjx.forward for the new state's kinematics)."""
+    from mujoco import mjx
+
+    dt = model.opt.timestep
+    q0, v0, t0 = d.qpos, d.qvel, d.time
+    ab = jnp.asarray(_RK4, d.qvel.dtype)
+
+    def stage(carry, x):
+        sq, sv, kq_prev, kv_prev = carry  # sums of b_i k_i; the previous stage's qvel, qacc
+        a, b = x[0], x[1]
+        kq = (v0 + (a * kv_prev) * dt).astype(v0.dtype)  # this stage's qvel
+        qs = (q0 + dt * (a * kq_prev)).astype(q0.dtype)  # and qpos
+        kv = mjx.forward(model, d.replace(qpos=qs, qvel=kq, time=t0 + a * dt)).qacc.astype(v0.dtype)
+        return (sq + b * kq, sv + b * kv, kq, kv), None
+
+    z = jnp.zeros_like(v0)
+    (sq, sv, _, _), _ = jax.lax.scan(stage, (z, z, z, z), ab)
+    return d.replace(qpos=q0 + dt * sq, qvel=v0 + sv * dt, time=t0 + dt)
 
 
 def mjx_params(model) -> MJXParams:

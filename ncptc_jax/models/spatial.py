@@ -211,27 +211,29 @@ class Kinematics:
         db = np.asarray(tree.dof_body)
         hinge = jnp.asarray([tree.jnt_type[b] == 1 for b in db], dt)[:, None]
         ax = jnp.asarray(tree.jnt_axis[db], dt)
-        w = _mv(self.R[db], ax)
-        Pw = self.o[db] + _mv(self.R[db], jnp.asarray(tree.jnt_pos[db], dt))
+        wp = _mm(self.R[db], jnp.stack([ax, jnp.asarray(tree.jnt_pos[db], dt)], -1))  # (n, 3, 2)
+        w, Pw = wp[..., 0], self.o[db] + wp[..., 1]
         self.S = jnp.concatenate([hinge * w, hinge * jnp.cross(Pw, w) + (1.0 - hinge) * w], -1)
         self.anc = jnp.asarray(tree.anc, dt)
         self.tree = tree
 
     def to_body(self, X):
-        """World motion vectors (nb, 6) (one per body) -> body coordinates (nb, 6)."""
+        """World motion vectors (..., nb, 6) (one per body, any leading batch) -> body
+        coordinates (..., nb, 6): one batched product for the whole stack."""
         w, v = X[..., :3], X[..., 3:]
-        RT = jnp.swapaxes(self.R, -1, -2)
-        return jnp.concatenate([_mv(RT, w), _mv(RT, v - jnp.cross(self.o, w))], -1)
+        wv = jnp.stack([w, v - jnp.cross(self.o, w)], -2)  # (..., nb, 2, 3)
+        return jnp.einsum("bji,...bkj->...bki", self.R, wv).reshape(X.shape)
 
     def force_to_world(self, F):
         """Body force columns (nb, 6, k) -> world (nb, 6, k): [R n + o x R f; R f]."""
-        n, f = F[:, :3, :], F[:, 3:, :]
-        Rf = _mm(self.R, f)
-        return jnp.concatenate([_mm(self.R, n) + _mm(skew(self.o), Rf), Rf], -2)
+        k = F.shape[-1]
+        RF = _mm(self.R, jnp.concatenate([F[:, :3, :], F[:, 3:, :]], -1))  # (nb, 3, 2k): [R n, R f]
+        Rn, Rf = RF[..., :k], RF[..., k:]
+        return jnp.concatenate([Rn + jnp.cross(self.o[:, :, None], Rf, axisa=1, axisb=1, axisc=1), Rf], -2)
 
     def body_velocity(self, x):
-        """World spatial velocities (nb, 6) of the bodies for joint rates x (n,)."""
-        return self.anc @ (self.S * x[:, None])
+        """World spatial velocities (..., nb, 6) of the bodies for joint rates x (..., n)."""
+        return jnp.einsum("bj,...jc->...bc", self.anc, self.S * x[..., :, None])
 
     def dof_velocity(self, V):
         """(n, 6): the velocity of each dof's own body."""
@@ -262,25 +264,30 @@ def regressors(tree: Tree, q, qd, v, a, split: bool = True):
     dt = q.dtype
     kin = Kinematics(tree, q)
     S = kin.S
-    V = kin.body_velocity(qd)  # (nb, 6)
-    W = kin.body_velocity(v)
-    Vj = kin.dof_velocity(V)  # (n, 6)
-    cj = cross_motion(Vj, S)  # S_dot_j = V_body(j) x S_j
+    n = tree.n
+    VW = kin.body_velocity(jnp.stack([qd, v]))  # (2, nb, 6): body velocities for qd and v
+    V, W = VW[0], VW[1]
+    cj = cross_motion(kin.dof_velocity(V), S)  # S_dot_j = V_body(j) x S_j
     g0 = kin.gravity_acc(dt)
     A = g0[None, :] + kin.anc @ (S * a[:, None] + cj * v[:, None])
-    Vb, Wb, Ab = kin.to_body(V), kin.to_body(W), kin.to_body(A)
-    KV, KW = body_regressor(Vb), body_regressor(Wb)
-    Fb = (body_regressor(Ab - 0.5 * cross_motion(Vb, Wb))
-          + 0.5 * cross_force_mat(Vb, KW) + 0.5 * cross_force_mat(Wb, KV))
-    n = tree.n
+    # every world-to-body transform in one batched product: V, W, A (and gravity for Y2)
+    X = jnp.stack([V, W, A] + ([jnp.broadcast_to(g0, V.shape)] if split else []))
+    Xb = kin.to_body(X)
+    Vb, Wb = Xb[0], Xb[1]
+    Xb = Xb.at[2].add(-0.5 * cross_motion(Vb, Wb))
+    K = body_regressor(Xb)  # (3|4, nb, 6, 10): K(Vb), K(Wb), K(Ab - Vb x Wb / 2)[, K(g_b)]
+    KV, KW = K[0], K[1]
+    Fb = K[2] + 0.5 * cross_force_mat(jnp.stack([Vb, Wb]), jnp.stack([KW, KV])).sum(0)
     eye = jnp.eye(n, dtype=dt)
-    Y = _flatten(tree, kin.project(kin.force_to_world(Fb)), jnp.concatenate([eye * a, eye * qd], -1))
+    # one body-to-world transform and one projection for all column sets
+    Fw = kin.force_to_world(jnp.concatenate([Fb, KV, K[3]] if split else [Fb], -1))  # (nb, 6, 10 c)
+    blocks = kin.project(Fw)  # (n, nb, 10 c)
+    Y = _flatten(tree, blocks[..., :10], jnp.concatenate([eye * a, eye * qd], -1))
     if not split:
         return Y, None, None
-    Mw = kin.force_to_world(KV)  # momentum regressor, world
-    Y1 = _flatten(tree, kin.project(Mw), jnp.concatenate([eye * qd, jnp.zeros_like(eye)], -1))
-    G = kin.force_to_world(body_regressor(kin.to_body(jnp.broadcast_to(g0, V.shape))))
-    blocks2 = kin.project(G) - jnp.einsum("bj,jc,bck->jbk", kin.anc, cj, Mw)
+    Mw = Fw[..., 10:20]  # momentum regressor, world
+    Y1 = _flatten(tree, blocks[..., 10:20], jnp.concatenate([eye * qd, jnp.zeros_like(eye)], -1))
+    blocks2 = blocks[..., 20:30] - jnp.einsum("bj,jc,bck->jbk", kin.anc, cj, Mw)
     Y2 = _flatten(tree, blocks2, jnp.concatenate([jnp.zeros_like(eye), eye * qd], -1))
     return Y, Y1, Y2
 
@@ -296,7 +303,7 @@ def mass_matrix(tree: Tree, theta_full, q):
     pi, arma, _ = _unpack(tree, theta_full)
     I = spatial_inertia(pi)  # (nb, 6, 6) body frame
     # J_b in body coordinates: (nb, n, 6) = anc[b, j] X_b S_j
-    Sb = jnp.stack([kin.to_body(jnp.broadcast_to(S, (tree.nb, 6))) for S in kin.S], 1) if tree.n else None
+    Sb = jnp.swapaxes(kin.to_body(jnp.broadcast_to(kin.S[:, None, :], (tree.n, tree.nb, 6))), 0, 1)
     Jb = Sb * kin.anc[:, :, None]
     return jnp.einsum("bjc,bcd,bkd->jk", Jb, I, Jb) + jnp.diag(arma)
 

@@ -1,0 +1,52 @@
+"""The library's RK4 around mjx.forward (plants.rk4_scan) against mjx.step's own RK4 and
+against MuJoCo's C engine (mj_step, RK4): the same arithmetic, so the same state."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from ncptc_jax.models import plants
+from ncptc_jax.models.arm import MODELS
+from ncptc_jax.models.mjcf import rk4_scan_applies
+
+
+def _model(xml_path, dt=0.001):
+    m = mujoco.MjModel.from_xml_path(str(xml_path))
+    m.opt.timestep = dt
+    m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    return m
+
+
+@pytest.mark.parametrize("name", ["vp6242"])
+def test_rk4_scan_equals_mjx_step_and_mj_step(name):
+    m = _model(MODELS / f"{name}.xml")
+    assert rk4_scan_applies(m)
+    mx = mjx.put_model(m, impl="jax")
+    rng = np.random.default_rng(0)
+    q, v, tau = rng.uniform(-1, 1, (3, m.nv))
+    d = mjx.make_data(mx)
+    f = d.qpos.dtype  # float64 under the tests' x64 setting
+    d = d.replace(qpos=jnp.asarray(q, f), qvel=jnp.asarray(v, f), qfrc_applied=jnp.asarray(tau, f))
+    # 5 steps each, inside one compiled scan (as in a rollout)
+    roll = lambda f: jax.jit(lambda d: jax.lax.scan(lambda dd, _: (f(mx, dd), None), d, None, length=5)[0])
+    a, b = roll(plants.rk4_scan)(d), roll(mjx.step)(d)
+    # the same stages and the same arithmetic: equal up to XLA's fusion of the two programs
+    np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(a.qvel), np.asarray(b.qvel), rtol=0, atol=1e-12)
+    assert float(a.time) == pytest.approx(5 * m.opt.timestep)
+    # and MuJoCo's C engine
+    dc = mujoco.MjData(m)
+    dc.qpos[:], dc.qvel[:], dc.qfrc_applied[:] = q, v, tau
+    for _ in range(5):
+        mujoco.mj_step(m, dc)
+    np.testing.assert_allclose(np.asarray(a.qpos), dc.qpos, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(a.qvel), dc.qvel, rtol=0, atol=1e-9)
+
+
+def test_rk4_scan_not_applied_to_free_joints():
+    m = mujoco.MjModel.from_xml_string(
+        "<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body></worldbody></mujoco>")
+    assert not rk4_scan_applies(m)
