@@ -11,6 +11,7 @@ so payloads can be vmapped.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -123,7 +124,12 @@ class MJXPlant:
         """One timestep from the state (qpos, qvel, time): the mjx.Data is the template
         with these and qfrc_applied = tau, so nothing else is carried between steps (with
         contacts, constraints and actuators off, mjx.step reads nothing else of the
-        previous Data) and XLA drops every quantity the accelerations do not need."""
+        previous Data) and XLA drops every quantity the accelerations do not need. The
+        step is one jitted function per plant (`_jitted_step`), so MJX's Python is traced
+        once per process and plant, not in every rollout that contains it."""
+        return _jitted_step(self)(params, st, tau)
+
+    def _step(self, params, st, tau):
         from mujoco import mjx
         model = params if self.model is None else self.model.replace(
             body_mass=params.body_mass, body_inertia=params.body_inertia, dof_damping=params.dof_damping)
@@ -136,6 +142,15 @@ class MJXPlant:
         else:
             raise ValueError(f"rk4 must be 'scan' or 'mjx', got {self.rk4!r}")
         return MJXState(d.qpos, d.qvel, d.time)
+
+
+@functools.lru_cache(maxsize=32)
+def _jitted_step(plant: MJXPlant):
+    """jax.jit of plant._step, one per (equal) plant: its jaxpr is cached by JAX, so every
+    rollout of a comparison or a tuner reuses one trace of MJX's forward dynamics (measured
+    with cProfile on the 2-core CPU: tracing mjx.forward took about 1 s each time, twice per
+    rollout). Inside a rollout it is inlined by XLA like any nested jit."""
+    return jax.jit(plant._step)
 
 
 _RK4 = ((0.0, 1.0 / 6.0), (0.5, 1.0 / 3.0), (0.5, 1.0 / 3.0), (1.0, 1.0 / 6.0))  # (a_i, b_i)
