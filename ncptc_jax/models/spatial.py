@@ -112,11 +112,6 @@ def _mm(A, B):
     return A @ B
 
 
-def _mv(A, x):
-    """A @ x for small stacked matrices (..., i, j), (..., j)."""
-    return (A @ x[..., None])[..., 0]
-
-
 def _rodrigues(axis, angle):
     K = skew(jnp.asarray(axis, angle.dtype))
     return jnp.eye(3, dtype=angle.dtype) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * _mm(K, K)
