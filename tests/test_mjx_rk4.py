@@ -50,3 +50,29 @@ def test_rk4_scan_not_applied_to_free_joints():
     m = mujoco.MjModel.from_xml_string(
         "<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body></worldbody></mujoco>")
     assert not rk4_scan_applies(m)
+
+
+def test_bad_stepper_names_the_field():
+    from ncptc_jax.app.config import ConfigError, validate
+    from helpers import raw_config
+
+    raw = raw_config()
+    raw.setdefault("plant", {})["mjx_rk4"] = "euler"
+    with pytest.raises(ConfigError) as ei:
+        validate(raw)
+    assert ei.value.field == "plant.mjx_rk4"
+    assert "scan" in str(ei.value) and "mjx" in str(ei.value)
+
+
+def test_equal_plants_share_one_jitted_step():
+    """Two builds of the same config give equal MJX plants and one jitted step (so MJX is
+    traced once per process); another stepper is another plant."""
+    from ncptc_jax.app import build
+    from helpers import short_config
+
+    p1 = build.build(short_config(**{"plant.kind": "mjx"})).scenario.plant
+    p2 = build.build(short_config(**{"plant.kind": "mjx"})).scenario.plant
+    p3 = build.build(short_config(**{"plant.kind": "mjx", "plant.mjx_rk4": "mjx"})).scenario.plant
+    assert p1 is not p2 and p1 == p2
+    assert plants._jitted_step(p1) is plants._jitted_step(p2)
+    assert p3 != p1 and plants._jitted_step(p3) is not plants._jitted_step(p1)
