@@ -2,7 +2,9 @@
 world-to-body transforms of V, W, A and gravity in one batched product, one body-to-world
 transform and one projection for all column sets) against the previous round's module
 (commit 24f28b9, read with `git show`), in one process: time per evaluation inside a
-compiled lax.scan over 1000 random states, Y alone and (Y, Y1, Y2), float32.
+compiled lax.scan over 1000 random states, Y alone and (Y, Y1, Y2), float32, and the
+number of XLA:CPU kernels in each compiled program (fusions, library dots and copies:
+on this CPU each costs a fixed overhead per call, so their number sets the time).
 
 usage: XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \
        python benchmarks/regressor_batching.py      (run from a git checkout)
@@ -37,7 +39,7 @@ for name in ("vp6242", "panda"):
     tr = arm.tree
     X = jnp.asarray(np.random.default_rng(0).uniform(-1.5, 1.5, (L, 4, arm.n)), jnp.float32)
     diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(spatial.regressors(tr, *X[0]), old.regressors(tr, *X[0])))
-    fs = {}
+    fs, ops = {}, {}
     for lab, mod in (("previous", old), ("this round", spatial)):
         for split in (False, True):
             def fn(x, mod=mod, split=split):
@@ -45,12 +47,14 @@ for name in ("vp6242", "panda"):
             f = jax.jit(lambda X, fn=fn: jax.lax.scan(lambda c, x: (c + fn(x), None), jnp.float32(0.0), X)[0])
             f(X).block_until_ready()
             fs[(lab, split)] = f
+            txt = f.lower(X).compile().as_text()
+            ops[(lab, split)] = sum(txt.count(k) for k in (" fusion(", " dot(", " copy("))
     best = {k: 1e9 for k in fs}
     for _ in range(8):  # interleaved, best of 8
         for k, f in fs.items():
             t0 = time.perf_counter()
             f(X).block_until_ready()
             best[k] = min(best[k], time.perf_counter() - t0)
-    row = ", ".join(f"{lab} {'(Y, Y1, Y2)' if split else 'Y'} {best[(lab, split)] / L * 1e6:.2f} us"
-                    for lab, split in fs)
+    row = ", ".join(f"{lab} {'(Y, Y1, Y2)' if split else 'Y'} {best[(lab, split)] / L * 1e6:.2f} us "
+                    f"({ops[(lab, split)]} kernels)" for lab, split in fs)
     print(f"{name}: {row}; max |difference| float32 {diff:.2e}", flush=True)

@@ -76,3 +76,18 @@ def test_equal_plants_share_one_jitted_step():
     assert p1 is not p2 and p1 == p2
     assert plants._jitted_step(p1) is plants._jitted_step(p2)
     assert p3 != p1 and plants._jitted_step(p3) is not plants._jitted_step(p1)
+
+
+def test_six_joint_mjx_rollout_equals_the_closed_form_plant():
+    """The VP-6242 NCLPTC rollout with the MJX plant (the library's RK4 around mjx.forward)
+    and with the closed-form plant (the spatial recursions, RK4): one closed loop, float64."""
+    from ncptc_jax.app.api import simulate
+    from helpers import short_config
+
+    over = {"run.dtype": "float64"}
+    _, t1, _ = simulate(short_config("vp6242_tracking", horizon=0.05, **over, **{"plant.kind": "closed_form"}))
+    b2, t2, _ = simulate(short_config("vp6242_tracking", horizon=0.05, **over, **{"plant.kind": "mjx"}))
+    assert b2.scenario.plant.rk4 == "scan"
+    # measured: 1.1e-16 rad and 1.3e-14 N m over these 50 steps
+    assert np.max(np.abs(t1.record.q - t2.record.q)) < 1e-13
+    assert np.max(np.abs(t1.record.tau - t2.record.tau)) < 1e-11

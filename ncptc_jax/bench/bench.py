@@ -99,7 +99,7 @@ def bare_mjx(name, batches, steps, stepper="mjx"):
     from ncptc_jax.models import plants
     from ncptc_jax.models.mjcf import mj_model_for
 
-    stepf = mjx.step if stepper == "mjx" else plants.rk4_scan
+    stepf = {"mjx": mjx.step, "scan": plants.rk4_scan}[stepper]
 
     cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
     b = build.build(cfg)
@@ -252,22 +252,17 @@ def nlink_part(quick):
             row["pinocchio_rnea_vs_mj_inverse_max_abs"] = float(np.max(np.abs(pin.rnea(pm, pd, q, v, a) - ref)))
             row["ratio_recursive_in_scan_to_pinocchio"] = row["regressor_recursive_in_scan_us"] / row["pinocchio_regressor_call_us"]
             row["ratio_recursive_call_to_pinocchio"] = row["regressor_recursive_call_us"] / row["pinocchio_regressor_call_us"]
-        # one full control step (the real-time wrapper, MuJoCo C as the robot, unpaced)
-        cfg = config.load(shipped_config(cfg_name))
-        rt = realtime.RealTimeController(cfg).configure()
-        realtime.run_loop(rt, 0.5 if quick else 3.0, paced=False)
-        st = rt.stats()
-        row.update({"control_step_config": cfg_name, "control_step_refresh": cfg["learning"]["refresh"],
-                    "control_step_p50_us": st["p50_us"], "control_step_p99_us": st["p99_us"],
-                    "control_step_p999_us": st["p999_us"], "control_step_max_us": st["max_us"],
-                    "control_step_compile_s": rt.compile_s})
-        if name == "panda":  # and the 7-joint real-time config (refresh = "block", no lambda_min monitor)
-            rt = realtime.RealTimeController(config.load(shipped_config("panda_realtime"))).configure()
+        # one full control step (the real-time wrapper, MuJoCo C as the robot, unpaced); for the
+        # 7-joint arm also its real-time config (refresh = "block", no lambda_min monitor)
+        for key, cname in (("control_step", cfg_name),) + ((("control_step_realtime", "panda_realtime"),)
+                                                           if name == "panda" else ()):
+            cfg = config.load(shipped_config(cname))
+            rt = realtime.RealTimeController(cfg).configure()
             realtime.run_loop(rt, 0.5 if quick else 3.0, paced=False)
             st = rt.stats()
-            row.update({"control_step_realtime_config": "panda_realtime",
-                        "control_step_realtime_p50_us": st["p50_us"], "control_step_realtime_p99_us": st["p99_us"],
-                        "control_step_realtime_p999_us": st["p999_us"]})
+            row.update({f"{key}_config": cname, f"{key}_refresh": cfg["learning"]["refresh"],
+                        **{f"{key}_{q}_us": st[f"{q}_us"] for q in ("p50", "p99", "p999", "max")},
+                        f"{key}_compile_s": rt.compile_s})
         # compile time of a (short) rollout of the config, MJX plant for the n-link arms
         cfg = _cfg(cfg_name, 20)
         b = build.build(cfg)

@@ -147,9 +147,10 @@ class MJXPlant:
 @functools.lru_cache(maxsize=32)
 def _jitted_step(plant: MJXPlant):
     """jax.jit of plant._step, one per (equal) plant: its jaxpr is cached by JAX, so every
-    rollout of a comparison or a tuner reuses one trace of MJX's forward dynamics (measured
-    with cProfile on the 2-core CPU: tracing mjx.forward took about 1 s each time, twice per
-    rollout). Inside a rollout it is inlined by XLA like any nested jit."""
+    rollout of a comparison or a tuner reuses one trace of MJX's forward dynamics (in an
+    exploratory cProfile on the 2-core CPU, tracing mjx.forward took about 1 s each time,
+    twice per rollout; README, n-link arms). Inside a rollout it is inlined by XLA like any
+    nested jit."""
     return jax.jit(plant._step)
 
 
