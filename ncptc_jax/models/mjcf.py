@@ -37,7 +37,7 @@ def mjx_plant(arm, cfg, phys, dtype):
     d = mjx.make_data(mx)
     xml = two_link.mjcf(phys) if cfg["arm"]["kind"] == "two_link" else arm.xml
     key = ("mjx", xml, float(m.opt.timestep), int(m.opt.integrator), int(m.opt.disableflags))
-    rk4 = cfg["plant"].get("mjx_rk4", "scan")
+    rk4 = cfg["plant"]["mjx_rk4"]
     if rk4 == "scan" and not rk4_scan_applies(m):
         rk4 = "mjx"  # free or ball joints, or activations: mjx.step's own RK4
     return plants.MJXPlant(template=d, dtype=dtype, model=mx, key=key, rk4=rk4), plants.mjx_params(mx)
