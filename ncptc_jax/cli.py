@@ -6,7 +6,9 @@ warnings (values without effect) print `warning: FIELD: message` on stderr. Resu
 written atomically; a diverged run still writes its metrics (`diverged`, `divergence_time`).
 `run` and `compare` print one line saying where the controllers' nominal model comes from
 (controller.theta_nominal, or the [arm]'s true parameters to one significant figure), also
-recorded as `nominal_model_source` in metrics.json / comparison.json.
+recorded as `nominal_model_source` in metrics.json / comparison.json. Every command takes
+`--compile-cache DIR` (default $NCPTC_COMPILE_CACHE): compiled executables are kept there and
+reused by later runs (`use_compile_cache`).
 """
 from __future__ import annotations
 
@@ -190,16 +192,38 @@ def cmd_bench(args):
     return bench_main(args)
 
 
+def use_compile_cache(path):
+    """Keep XLA's compiled executables in the folder `path` (JAX's persistent compilation
+    cache), so a later run of the same config, in this process or another, loads them
+    instead of compiling again (measured in the README, n-link arms: a 6-joint rollout
+    15-18 s compiled, about 1 s loaded). Takes effect also after earlier compilations in
+    this process. None: leave JAX's setting as it is (JAX_COMPILATION_CACHE_DIR)."""
+    if not path:
+        return
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    Path(path).mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    compilation_cache.reset_cache()  # re-read the setting at the next compilation
+
+
 def main(argv=None):
+    import os
+
     ap = argparse.ArgumentParser(prog="ncptc", description="Predefined-time composite adaptive control (NCLPTC) in JAX")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--compile-cache", metavar="DIR", default=os.environ.get("NCPTC_COMPILE_CACHE") or None,
+                        help="keep compiled executables in DIR and reuse them in later runs "
+                             "(default: $NCPTC_COMPILE_CACHE; unset: off)")
     sub = ap.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("run", help="run one controller on a case")
+    p = sub.add_parser("run", parents=[common], help="run one controller on a case")
     p.add_argument("config")
     p.add_argument("--out", default="out/run")
     p.add_argument("--controller", default=None)
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(fn=cmd_run)
-    p = sub.add_parser("compare", help="run every controller on a case")
+    p = sub.add_parser("compare", parents=[common], help="run every controller on a case")
     p.add_argument("config")
     p.add_argument("--out", default="out/compare")
     p.add_argument("--controllers", default=None, help="comma-separated subset")
@@ -209,10 +233,10 @@ def main(argv=None):
     p.add_argument("--budget", type=int, default=None, help="--tuned: training rollouts per controller")
     p.add_argument("--resume", action="store_true", help="--tuned: keep the controllers already done")
     p.set_defaults(fn=cmd_compare)
-    p = sub.add_parser("validate", help="check a config without running it")
+    p = sub.add_parser("validate", parents=[common], help="check a config without running it")
     p.add_argument("config")
     p.set_defaults(fn=cmd_validate)
-    p = sub.add_parser("realtime", help="run a controller in a wall-clock loop against MuJoCo's C engine")
+    p = sub.add_parser("realtime", parents=[common], help="run a controller in a wall-clock loop against MuJoCo's C engine")
     p.add_argument("config")
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--out", default="out/realtime")
@@ -221,7 +245,7 @@ def main(argv=None):
     p.add_argument("--spin-us", type=float, default=200.0,
                    help="busy-wait this long before each period instead of sleeping (>= the period: never sleep)")
     p.set_defaults(fn=cmd_realtime)
-    p = sub.add_parser("tune", help="tune gains by gradients through batched rollouts")
+    p = sub.add_parser("tune", parents=[common], help="tune gains by gradients through batched rollouts")
     p.add_argument("config")
     p.add_argument("--out", default="out/tune")
     p.add_argument("--resume", action="store_true")
@@ -229,13 +253,13 @@ def main(argv=None):
     p.add_argument("--controller", default=None,
                    help="tune this controller instead of controller.name (nclptc or any baseline)")
     p.set_defaults(fn=cmd_tune)
-    p = sub.add_parser("excite", help="optimise a Fourier reference for interval excitation; write a config using it")
+    p = sub.add_parser("excite", parents=[common], help="optimise a Fourier reference for interval excitation; write a config using it")
     p.add_argument("config")
     p.add_argument("--out", default="out/excite")
     p.add_argument("--iters", type=int, default=None, help="optimiser iterations (default excite.iters)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=cmd_excite)
-    p = sub.add_parser("bench", help="throughput benchmarks")
+    p = sub.add_parser("bench", parents=[common], help="throughput benchmarks")
     p.add_argument("--out", default="out/bench")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--parts", default=None,
@@ -245,6 +269,8 @@ def main(argv=None):
     p.set_defaults(fn=cmd_bench)
     args = ap.parse_args(argv)
     from ncptc_jax.app.config import ConfigError
+
+    use_compile_cache(args.compile_cache)
 
     try:
         return args.fn(args)

@@ -115,3 +115,42 @@ def test_compare_every_controller_on_an_mjcf_arm_with_the_mjx_plant(tmp_path):
         assert m["nonfinite_steps"] == 0, name
         assert all(abs(x) < 1.0 for x in m["rmse"]), name
     assert (tmp_path / "c" / "comparison.md").read_text().count("|") > 20
+
+
+def test_compile_cache_reuses_executables_across_runs(tmp_path):
+    """`--compile-cache DIR`: the first run writes XLA's executables there; a second run,
+    with JAX's in-memory caches cleared (as in a new process), loads them (JAX's
+    cache-hit events) and gives the same metrics."""
+    import jax
+    from jax.experimental.compilation_cache import compilation_cache
+
+    raw = (ROOT / "configs" / "case1_regulation.toml").read_text().replace("horizon = 7.0", "horizon = 0.05").replace("T_e = 0.3", "T_e = 0.05")
+    cfgp = tmp_path / "c.toml"
+    cfgp.write_text(raw)
+    cache = tmp_path / "xla"
+    hits = []
+
+    def listen(event, **kw):
+        if event == "/jax/compilation_cache/cache_hits":
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(listen)
+    try:
+        runs = []
+        for k in range(2):
+            jax.clear_caches()
+            out = tmp_path / f"r{k}"
+            assert cli.main(["run", str(cfgp), "--out", str(out), "--no-figures", "--compile-cache", str(cache)]) == 0
+            runs.append(json.loads((out / "metrics.json").read_text()))
+            if k == 0:
+                written = sorted(p.name for p in cache.iterdir())
+                assert written and not hits
+        assert hits, "the second run compiled again instead of loading the cached executables"
+        assert sorted(p.name for p in cache.iterdir()) == written
+        for m in runs:
+            m.pop("wall_time_s")
+        assert runs[0] == runs[1]
+    finally:
+        jax.monitoring.unregister_event_listener(listen)
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
