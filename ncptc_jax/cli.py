@@ -153,13 +153,15 @@ def cmd_realtime(args):
     name = args.controller or cfg["controller"]["name"]
     warnings = _warn(cfg, [name])
     rt = realtime.RealTimeController(cfg, name).configure()
+    probe = realtime.host_probe()  # the host's own latency, beside the loop's
     rec = realtime.run_loop(rt, args.seconds, paced=not args.unpaced, spin_us=args.spin_us)
     st = rt.stats()
     dev = jax.devices()[0]
     lat = {**st, "controller": name, "config": cfg["_path"], "paced": not args.unpaced, "compile_s": rt.compile_s,
            "device": f"{dev.platform}: {dev.device_kind}", "host": platform.processor() or platform.machine(),
            "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "spin_us": args.spin_us,
-           "late_start_p99_us": float(np.percentile(rec["late_us"], 99)) if not args.unpaced else None}
+           "late_start_p99_us": float(np.percentile(rec["late_us"], 99)) if not args.unpaced else None,
+           "host_probe": probe}
     met, _ = realtime.loop_metrics(rt, rec)
     met.update(controller=name, warnings=warnings, plant="mujoco C mj_step (realtime loop)")
     atomic_savez(out / "trajectory.npz", **{k: v for k, v in rec.items()}, latency_us=rt.latencies_us())
@@ -169,6 +171,8 @@ def cmd_realtime(args):
     atomic_write_json(out / "metrics.json", met)  # written last
     print(f"{name}: {st['steps']} steps, misses {st['misses']}, p50 {st['p50_us']:.0f} us, p99 {st['p99_us']:.0f} us, "
           f"p99.9 {st['p999_us']:.0f} us, max {st['max_us']:.0f} us; violations {met['ppb_violations']} -> {out}")
+    print(f"host probe: trivial compiled call p50 {probe['call_p50_us']:.1f} us, p99 {probe['call_p99_us']:.1f} us; "
+          f"fixed Python work p50 {probe['python_p50_us']:.1f} us, p99 {probe['python_p99_us']:.1f} us")
     return 0
 
 

@@ -91,6 +91,10 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     for k in ("steps", "misses", "p50_us", "p99_us", "p999_us", "max_us"):
         assert k in lat
     assert lat["steps"] == 200
+    probe = lat["host_probe"]  # the host's own latency, recorded beside the loop's
+    assert set(probe) == {"call_p50_us", "call_p99_us", "call_p999_us", "python_p50_us", "python_p99_us"}
+    assert 0 < probe["call_p50_us"] <= probe["call_p99_us"] <= probe["call_p999_us"]
+    assert 0 < probe["python_p50_us"] <= probe["python_p99_us"]
     met = json.loads((out / "metrics.json").read_text())
     assert met["ppb_violations"] == 0 and not met["diverged"]
     assert (out / "figures" / "latency.png").exists()

@@ -233,6 +233,38 @@ class RealTimeController:
         return np.asarray(self._lat) * 1e6
 
 
+def host_probe(seconds: float = 1.0) -> dict:
+    """How quiet the host is, measured beside a latency figure: a trivial compiled call made
+    the way `update` makes its call (a donated state vector, a numpy input, a numpy output)
+    and a fixed pure-Python workload, each timed back to back for about seconds / 2 [us].
+    On a shared or virtual machine the same code's step latency varies with the host (the
+    2-core CPU of the README: the same step's median 1.5-1.8x apart in two sessions); these
+    figures let two runs be compared. Returns {call_p50_us, call_p99_us, call_p999_us, python_p50_us, python_p99_us}."""
+    f = jax.jit(lambda s, x: (s + x[0], x * 2.0), donate_argnums=(0,)).lower(
+        jnp.zeros(64, jnp.float32), jnp.zeros(8, jnp.float32)).compile()
+    s, x = jnp.zeros(64, jnp.float32), np.zeros(8, np.float32)
+    pc = time.perf_counter
+
+    def timed(fn):
+        lat, end = [], pc() + seconds / 2
+        while pc() < end:
+            t0 = pc()
+            fn()
+            lat.append(pc() - t0)
+        return np.asarray(lat[len(lat) // 10:]) * 1e6  # the first tenth as warm-up
+
+    def call():
+        nonlocal s
+        s, o = f(s, x)
+        np.asarray(o)
+
+    c = timed(call)
+    py = timed(lambda: sum(range(500)))
+    return {"call_p50_us": float(np.percentile(c, 50)), "call_p99_us": float(np.percentile(c, 99)),
+            "call_p999_us": float(np.percentile(c, 99.9)), "python_p50_us": float(np.percentile(py, 50)),
+            "python_p99_us": float(np.percentile(py, 99))}
+
+
 # ----------------------------------------------------------------------------- the loop
 def mujoco_robot(cfg, built):
     """(MjModel, MjData) of the configured arm for MuJoCo's C engine, at the built initial state."""

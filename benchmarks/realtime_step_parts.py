@@ -1,0 +1,130 @@
+"""Issue 16: where a real-time control step's time goes, in one process. For one config,
+in interleaved rounds (so that the host's drift falls on every variant alike), the
+latency of
+  * `RealTimeController.update` (what `ncptc realtime` times: the call, the numpy input
+    and output, the guard's bookkeeping in Python),
+  * the compiled step called directly with the numpy input and its output read back,
+  * the same with a device-resident input and no read-back,
+  * a trivial compiled call of the same form (`realtime.host_probe`'s),
+  * a compiled chain of 100 (7n x 7n) @ (7n,) dots, each followed by a fusion (200 XLA:CPU
+    operations: what that many operations cost on their own),
+each back to back for `--calls` calls per round (no physics, no pacing), median over the
+rounds of each round's p50 and p99 [us], Python's garbage collector paused as in
+`run_loop`. With --set, the config with those overrides is timed beside the config itself,
+in the same rounds.
+
+usage: XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \
+       python benchmarks/realtime_step_parts.py configs/case1_regulation.toml \
+       [--set learning.refresh=block learning.monitor=false] [--rounds 6] [--out FILE.json]
+"""
+import argparse
+import gc
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ncptc_jax.app import config
+from ncptc_jax.app.io import atomic_write_json
+from ncptc_jax.app.realtime import RealTimeController
+
+
+def _value(v):
+    return {"true": True, "false": False}.get(v, v)
+
+
+def _step_fns(rt, label):
+    """The three timed forms of one controller's step (see the module docstring)."""
+    q0, qd0 = np.asarray(rt.built.params.q0), np.asarray(rt.built.params.qd0)
+    rt.activate(q0, qd0)
+    inp_dev = jnp.asarray(rt._inp)
+
+    def update(k):
+        rt.update(k * rt.dt, q0, qd0)
+
+    def step_numpy(k):
+        rt._flat, out = rt._step(rt._flat, rt._inp)
+        np.asarray(out)
+
+    def step_device(k):
+        rt._flat, out = rt._step(rt._flat, inp_dev)
+        out.block_until_ready()
+
+    return {f"{label}: update": update, f"{label}: compiled step, numpy in and out": step_numpy,
+            f"{label}: compiled step, device input, no read-back": step_device}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("config")
+    ap.add_argument("--set", nargs="*", default=[], help="config overrides section.key=value")
+    ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--calls", type=int, default=1500)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
+    over = {k: _value(v) for k, v in (s.split("=", 1) for s in a.set)}
+    fns = {}
+    rts = {"config": RealTimeController(config.load(a.config)).configure()}
+    if over:
+        rts["with --set"] = RealTimeController(config.load(a.config, overrides=over)).configure()
+    for label, rt in rts.items():
+        fns.update(_step_fns(rt, label))
+    triv = jax.jit(lambda s, x: (s + x[0], x * 2.0), donate_argnums=(0,)).lower(
+        jnp.zeros(64, jnp.float32), jnp.zeros(8, jnp.float32)).compile()
+    ts = [jnp.zeros(64, jnp.float32)]
+    tx = np.zeros(8, np.float32)
+
+    def trivial(k):
+        ts[0], o = triv(ts[0], tx)
+        np.asarray(o)
+
+    def chain(x, A):  # 100 small dots, each with its own fusion: 200 XLA:CPU operations
+        for i in range(100):
+            x = jnp.tanh(A @ x) + i
+        return x
+
+    n = rts["config"].n
+    chain_c = jax.jit(chain).lower(jnp.zeros(7 * n), jnp.zeros((7 * n, 7 * n))).compile()
+    cx, cA = jnp.zeros(7 * n), 0.1 * jnp.eye(7 * n)
+
+    def chain200(k):
+        chain_c(cx, cA).block_until_ready()
+
+    fns.update({"trivial compiled call": trivial, "compiled chain of 200 small operations": chain200})
+    per_round = {k: [] for k in fns}
+    pc = time.perf_counter
+    gc.collect()
+    gc.freeze()
+    gc.disable()  # as run_loop does
+    for _ in range(a.rounds):
+        for name, fn in fns.items():
+            lat = np.empty(a.calls)
+            for k in range(a.calls):
+                t0 = pc()
+                fn(k)
+                lat[k] = pc() - t0
+            per_round[name].append(np.percentile(lat[a.calls // 10:] * 1e6, [50, 99]).tolist())
+    rows = {}
+    for name, v in per_round.items():
+        arr = np.asarray(v)
+        rows[name] = {"p50_us_median": float(np.median(arr[:, 0])), "p99_us_median": float(np.median(arr[:, 1])),
+                      "p50_us_rounds": arr[:, 0].round(1).tolist(), "p99_us_rounds": arr[:, 1].round(1).tolist()}
+        print(f"{name:60s} p50 {rows[name]['p50_us_median']:7.1f} us  p99 {rows[name]['p99_us_median']:7.1f} us"
+              f"   (p50 per round {' '.join('%.0f' % x for x in arr[:, 0])})")
+    ops = {}
+    for label, rt in rts.items():
+        txt = rt._step.as_text()
+        entry = txt[txt.index("ENTRY"):]
+        ops[label] = {"entry_fusions": entry.count(" fusion("), "entry_dots": entry.count(" dot(")}
+        print(f"{label}: compiled step, {ops[label]['entry_fusions']} fusions and {ops[label]['entry_dots']} dots "
+              "at top level")
+    res = {"config": a.config, "overrides": over, "rounds": a.rounds, "calls": a.calls, "ops": ops,
+           "device": jax.devices()[0].device_kind, "rows": rows}
+    if a.out:
+        atomic_write_json(a.out, res)
+
+
+if __name__ == "__main__":
+    main()
