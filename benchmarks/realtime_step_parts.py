@@ -11,7 +11,8 @@ latency of
 each back to back for `--calls` calls per round (no physics, no pacing), median over the
 rounds of each round's p50 and p99 [us], Python's garbage collector paused as in
 `run_loop`. With --set, the config with those overrides is timed beside the config itself,
-in the same rounds.
+in the same rounds; with --controllers, the compiled steps of other controllers on the
+same config too.
 
 usage: XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \
        python benchmarks/realtime_step_parts.py configs/case1_regulation.toml \
@@ -61,6 +62,8 @@ def main():
     ap.add_argument("--set", nargs="*", default=[], help="config overrides section.key=value")
     ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--calls", type=int, default=1500)
+    ap.add_argument("--controllers", default="",
+                    help="comma list: also time these controllers' compiled steps (device input) in the same rounds")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
     jax.config.update("jax_cpu_enable_async_dispatch", False)
@@ -71,6 +74,11 @@ def main():
         rts["with --set"] = RealTimeController(config.load(a.config, overrides=over)).configure()
     for label, rt in rts.items():
         fns.update(_step_fns(rt, label))
+    cfg = config.load(a.config)
+    for name in filter(None, a.controllers.split(",")):
+        rts[name] = RealTimeController(cfg, name).configure()
+        fns[f"{name}: compiled step, device input, no read-back"] = _step_fns(rts[name], name)[
+            f"{name}: compiled step, device input, no read-back"]
     triv = jax.jit(lambda s, x: (s + x[0], x * 2.0), donate_argnums=(0,)).lower(
         jnp.zeros(64, jnp.float32), jnp.zeros(8, jnp.float32)).compile()
     ts = [jnp.zeros(64, jnp.float32)]
@@ -117,7 +125,8 @@ def main():
     for label, rt in rts.items():
         txt = rt._step.as_text()
         entry = txt[txt.index("ENTRY"):]
-        ops[label] = {"entry_fusions": entry.count(" fusion("), "entry_dots": entry.count(" dot(")}
+        ops[label] = {"entry_fusions": entry.count(" fusion("), "entry_dots": entry.count(" dot("),
+                      "state_size": int(rt._flat.size)}
         print(f"{label}: compiled step, {ops[label]['entry_fusions']} fusions and {ops[label]['entry_dots']} dots "
               "at top level")
     res = {"config": a.config, "overrides": over, "rounds": a.rounds, "calls": a.calls, "ops": ops,
