@@ -118,39 +118,50 @@ def test_compare_every_controller_on_an_mjcf_arm_with_the_mjx_plant(tmp_path):
 
 
 def test_compile_cache_reuses_executables_across_runs(tmp_path):
-    """`--compile-cache DIR`: the first run writes XLA's executables there; a second run,
-    with JAX's in-memory caches cleared (as in a new process), loads them (JAX's
-    cache-hit events) and gives the same metrics."""
-    import jax
-    from jax.experimental.compilation_cache import compilation_cache
+    """`--compile-cache DIR`: a run writes XLA's executables there; a second run, in a new
+    process, loads them (JAX's "Persistent compilation cache hit" log), writes nothing new
+    and gives the same metrics. Both runs are fresh processes: the cache key covers JAX's
+    process-wide settings, which the test session changes."""
+    import os
 
-    raw = (ROOT / "configs" / "case1_regulation.toml").read_text().replace("horizon = 7.0", "horizon = 0.05").replace("T_e = 0.3", "T_e = 0.05")
+    raw = (ROOT / "configs" / "case1_regulation.toml").read_text()
+    raw = raw.replace("horizon = 7.0", "horizon = 0.037").replace("T_e = 0.3", "T_e = 0.037")
     cfgp = tmp_path / "c.toml"
     cfgp.write_text(raw)
     cache = tmp_path / "xla"
-    hits = []
+    env = {**os.environ, "JAX_LOG_COMPILES": "1"}  # logs each persistent-cache hit
+    logs = []
+    for d in ("r0", "r1"):
+        r = subprocess.run([sys.executable, "-m", "ncptc_jax.cli", "run", str(cfgp), "--out", str(tmp_path / d),
+                            "--no-figures", "--compile-cache", str(cache)], capture_output=True, text=True, env=env)
+        assert r.returncode == 0, r.stderr[-2000:]
+        logs.append(r.stderr)
+        if d == "r0":
+            written = sorted(p.name for p in cache.iterdir())
+            assert written and "Persistent compilation cache hit" not in r.stderr
+    assert "Persistent compilation cache hit for 'jit_rollout'" in logs[1], "the second run compiled again"
+    assert sorted(p.name for p in cache.iterdir()) == written
+    runs = [json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("r0", "r1")]
+    for m in runs:
+        m.pop("wall_time_s")
+    assert runs[0] == runs[1]
 
-    def listen(event, **kw):
-        if event == "/jax/compilation_cache/cache_hits":
-            hits.append(event)
 
-    jax.monitoring.register_event_listener(listen)
+def test_compile_cache_takes_effect_after_earlier_compilations(tmp_path):
+    """use_compile_cache works in a process that has compiled before: the programs
+    compiled after it are written to the folder."""
+    import jax
+    import jax.numpy as jnp
+    from jax.experimental.compilation_cache import compilation_cache
+
+    jax.jit(lambda x: x + 1.0)(jnp.ones(2)).block_until_ready()  # an earlier compilation
+    min_s = jax.config.jax_persistent_cache_min_compile_time_secs
     try:
-        runs = []
-        for k in range(2):
-            jax.clear_caches()
-            out = tmp_path / f"r{k}"
-            assert cli.main(["run", str(cfgp), "--out", str(out), "--no-figures", "--compile-cache", str(cache)]) == 0
-            runs.append(json.loads((out / "metrics.json").read_text()))
-            if k == 0:
-                written = sorted(p.name for p in cache.iterdir())
-                assert written and not hits
-        assert hits, "the second run compiled again instead of loading the cached executables"
-        assert sorted(p.name for p in cache.iterdir()) == written
-        for m in runs:
-            m.pop("wall_time_s")
-        assert runs[0] == runs[1]
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # cache even tiny programs
+        cli.use_compile_cache(tmp_path / "xla")
+        jax.jit(lambda x: jnp.sin(x) * 3.25 - 0.125)(jnp.arange(5.0)).block_until_ready()
+        assert any((tmp_path / "xla").iterdir())
     finally:
-        jax.monitoring.unregister_event_listener(listen)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_s)
         jax.config.update("jax_compilation_cache_dir", None)
         compilation_cache.reset_cache()

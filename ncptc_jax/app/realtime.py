@@ -50,10 +50,12 @@ from ncptc_jax.sim import rollout
 
 
 def single_thread_cpu_flags() -> str:
-    """XLA flags for a real-time process on a CPU: no intra-op thread pool (measured on the
-    2-core machine: the 7-joint regressor per call 26 -> 18-23 us, a 2-link control step's
-    p99 roughly halved; a torque loop runs on one core). Set them in XLA_FLAGS before JAX
-    starts (the command line does, unless XLA_FLAGS is already set)."""
+    """XLA flags for a real-time process on a CPU: no multi-threaded Eigen kernels inside an
+    operation (measured on the 2-core machine: the 7-joint regressor per call 26 -> 18-23 us,
+    a 2-link control step's p99 roughly halved; a torque loop runs on one core). XLA:CPU
+    still hands a program's operations to its intra-op pool when it runs the program
+    concurrently, which no flag changes (docs/realtime.md, CPU settings). Set them in
+    XLA_FLAGS before JAX starts (the command line does, unless XLA_FLAGS is already set)."""
     return "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
@@ -239,7 +241,8 @@ def host_probe(seconds: float = 1.0) -> dict:
     and a fixed pure-Python workload, each timed back to back for about seconds / 2 [us].
     On a shared or virtual machine the same code's step latency varies with the host (the
     2-core CPU of the README: the same step's median 1.5-1.8x apart in two sessions); these
-    figures let two runs be compared. Returns {call_p50_us, call_p99_us, call_p999_us, python_p50_us, python_p99_us}."""
+    figures let two runs be compared.
+    Returns {call_p50_us, call_p99_us, call_p999_us, python_p50_us, python_p99_us}."""
     f = jax.jit(lambda s, x: (s + x[0], x * 2.0), donate_argnums=(0,)).lower(
         jnp.zeros(64, jnp.float32), jnp.zeros(8, jnp.float32)).compile()
     s, x = jnp.zeros(64, jnp.float32), np.zeros(8, np.float32)
