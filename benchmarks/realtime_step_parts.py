@@ -45,11 +45,11 @@ def _step_fns(rt, label):
         rt.update(k * rt.dt, q0, qd0)
 
     def step_numpy(k):
-        rt._flat, out = rt._step(rt._flat, rt._inp)
+        rt._state, out = rt._step(rt._state, rt._inp)
         np.asarray(out)
 
     def step_device(k):
-        rt._flat, out = rt._step(rt._flat, inp_dev)
+        rt._state, out = rt._step(rt._state, inp_dev)
         out.block_until_ready()
 
     return {f"{label}: update": update, f"{label}: compiled step, numpy in and out": step_numpy,
@@ -126,7 +126,7 @@ def main():
         txt = rt._step.as_text()
         entry = txt[txt.index("ENTRY"):]
         ops[label] = {"entry_fusions": entry.count(" fusion("), "entry_dots": entry.count(" dot("),
-                      "state_size": int(rt._flat.size)}
+                      "state_size": int(sum(c.size for c in rt._state)), "state_vectors": len(rt._state)}
         print(f"{label}: compiled step, {ops[label]['entry_fusions']} fusions and {ops[label]['entry_dots']} dots "
               "at top level")
     res = {"config": a.config, "overrides": over, "rounds": a.rounds, "calls": a.calls, "ops": ops,

@@ -115,3 +115,46 @@ def test_driver_examples_in_the_docs_run(monkeypatch):
     assert len(blocks) == 2
     for code in blocks:
         exec(compile(code, "docs/realtime.md", "exec"), {})
+
+
+def test_split_ring_and_packed_state_give_the_stacked_layouts_numbers_bit_for_bit():
+    """The real-time wrapper holds the excitation ring as separate blocks and packs the
+    state into vectors of at most 128 values (so XLA:CPU runs the step sequentially): over
+    350 steps (three block ends, learning from data) every torque and the final state are
+    the same float32 numbers as with the stacked ring of the batched rollouts."""
+    import jax
+    import jax.numpy as jnp
+
+    from ncptc_jax.app import build
+
+    cfg = short_config("case1_regulation", horizon=0.35)
+    b = build.build(cfg)
+    ctrl, g, ref = b.scenario.controller, b.params.gains, b.params.ref
+    dt = b.scenario.dt
+    st = ctrl.init(g, jnp.float32(0.0), b.params.q0, b.params.qd0, ref)
+    st_split = realtime._split_rings(st)
+    assert isinstance(st_split.exc.blocks_T, tuple) and len(st_split.exc.blocks_T) == st.exc.blocks_T.shape[0]
+    packer = realtime.StatePacker(st_split, jnp.float32)
+    chunks = packer.pack(st_split)
+    assert len(chunks) > 1 and max(c.size for c in chunks) <= realtime.SMALL_BUFFER
+    for x, y in zip(jax.tree_util.tree_leaves(packer.unpack(chunks)), jax.tree_util.tree_leaves(st_split)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+    @jax.jit
+    def run(s0):
+        def body(s, k):
+            t = k.astype(jnp.float32) * dt
+            ph = 3.0 * t + jnp.arange(2, dtype=jnp.float32)
+            q = (b.params.q0 + 0.3 * jnp.sin(ph)).astype(jnp.float32)  # a moving arm: excitation
+            qd = (0.9 * jnp.cos(ph)).astype(jnp.float32)
+            tau, s, _ = ctrl.step(g, s, t, q, qd, ref)
+            return s, tau
+        return jax.lax.scan(body, s0, jnp.arange(350))
+
+    s_a, tau_a = run(st)
+    s_b, tau_b = run(st_split)
+    np.testing.assert_array_equal(np.asarray(tau_a), np.asarray(tau_b))
+    s_b = s_b._replace(exc=s_b.exc._replace(blocks_T=jnp.stack(s_b.exc.blocks_T), blocks_N=jnp.stack(s_b.exc.blocks_N)))
+    for x, y in zip(jax.tree_util.tree_leaves(s_a), jax.tree_util.tree_leaves(s_b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert float(jnp.max(jnp.abs(s_a.exc.Theta_bar))) > 0  # the window did fill

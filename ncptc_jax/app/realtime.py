@@ -8,10 +8,12 @@
 
 This is the lifecycle robot middleware expects (ros2_control's on_configure / on_activate /
 update / on_deactivate; libfranka's torque callback is `update`): nothing is traced or
-compiled after `configure`, and each `update` passes one flat state vector (donated, so
-updated in place), one input vector [t, q, qd, tau_last] and gets one output vector back:
-no new shapes, no per-leaf dispatch cost (measured: a state pytree of ~40 small arrays
-cost about 6 us per leaf per call on the 2-core CPU, more than the 7-joint regressor).
+compiled after `configure`, and each `update` passes the state packed into a few vectors
+(donated, so updated in place; StatePacker), one input vector [t, q, qd, tau_last] and gets
+one output vector back: no new shapes, little per-leaf dispatch cost (measured: a state
+pytree of ~40 small arrays cost about 6 us per leaf per call on the 2-core CPU, more than the
+7-joint regressor). For small arms the vectors are at most 512 bytes each, so that XLA:CPU
+runs the step on the calling thread (StatePacker); for n-link arms the state is one vector.
 
 The torque path is guarded, every limit a field of the config's `[realtime]` table:
 
@@ -41,7 +43,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.flatten_util import ravel_pytree
 
 from ncptc_jax.app import build as _build
 from ncptc_jax.laws import ppf as _ppf
@@ -81,6 +82,69 @@ def safety_from_config(cfg) -> Safety:
                   rt.get("deadline") or None)
 
 
+SMALL_BUFFER = 128  # values of float32 (512 bytes): XLA:CPU's limit for sequential execution
+
+
+def _split_rings(state):
+    """The controller state with every excitation ring of small blocks (m * m <=
+    SMALL_BUFFER) held as K separate blocks (learning.split_ring): the same numbers."""
+    from ncptc_jax.laws import learning
+
+    def f(x):
+        if isinstance(x, learning.ExcitationState) and x.cur_T.size <= SMALL_BUFFER:
+            return learning.split_ring(x)
+        return x
+
+    return jax.tree_util.tree_map(f, state, is_leaf=lambda x: isinstance(x, learning.ExcitationState))
+
+
+class StatePacker:
+    """A controller state as a tuple of vectors of one dtype, and back.
+
+    When every array of the state has at most SMALL_BUFFER values, they are packed into
+    vectors of at most SMALL_BUFFER values (first fit, largest first): then no buffer of
+    the compiled step exceeds 512 bytes, and jaxlib's CPU runtime runs the step's
+    operations in order on the calling thread instead of handing them to its thread pool
+    (measured: the 2-link NCLPTC step 3-6x faster, README, Real-time control). Otherwise
+    one vector of the whole state, in leaf order (as jax.flatten_util.ravel_pytree)."""
+
+    def __init__(self, st0, dtype, chunk: int | None = SMALL_BUFFER):
+        leaves, self.treedef = jax.tree_util.tree_flatten(st0)
+        self.shapes = [np.shape(x) for x in leaves]
+        self.dtypes = [jnp.asarray(x).dtype for x in leaves]
+        self.dtype = dtype
+        sizes = [int(np.prod(sh)) for sh in self.shapes]
+        if chunk and sizes and max(sizes) <= chunk:
+            bins, loads = [], []
+            for i in sorted(range(len(sizes)), key=lambda i: -sizes[i]):
+                for b in range(len(bins)):
+                    if loads[b] + sizes[i] <= chunk:
+                        bins[b].append(i)
+                        loads[b] += sizes[i]
+                        break
+                else:
+                    bins.append([i])
+                    loads.append(sizes[i])
+            self.bins = bins
+        else:
+            self.bins = [list(range(len(leaves)))]
+        self.sizes = sizes
+
+    def pack(self, state):
+        leaves = jax.tree_util.tree_leaves(state)
+        return tuple(jnp.concatenate([jnp.ravel(leaves[i]).astype(self.dtype) for i in b] or
+                                     [jnp.zeros((0,), self.dtype)]) for b in self.bins)
+
+    def unpack(self, chunks):
+        leaves = [None] * len(self.shapes)
+        for c, b in zip(chunks, self.bins):
+            o = 0
+            for i in b:
+                leaves[i] = c[o:o + self.sizes[i]].reshape(self.shapes[i]).astype(self.dtypes[i])
+                o += self.sizes[i]
+        return jax.tree_util.tree_unflatten(self.treedef, leaves)
+
+
 def _commit_applied(state, tau):
     """The learning controllers' filters get the applied torque (their filt.taup)."""
     filt = getattr(state, "filt", None)
@@ -115,16 +179,16 @@ class RealTimeController:
         self.dt = float(b.scenario.dt)
         self.dtype = b.dtype
         self.n = int(b.params.q0.shape[0])
-        st0 = ctrl.init(g, jnp.asarray(0.0, b.dtype), b.params.q0, b.params.qd0, ref)
-        flat0, self._unravel = ravel_pytree(st0)
+        st0 = _split_rings(ctrl.init(g, jnp.asarray(0.0, b.dtype), b.params.q0, b.params.qd0, ref))
+        packer = self.packer = StatePacker(st0, b.dtype)
+        flat0 = packer.pack(st0)
         self.m = int(self.step_info_size(st0))
         n, dt = self.n, self.dt
         tau_max = jnp.asarray(self.safety.tau_max, b.dtype)
         dtau = jnp.asarray(self.safety.rate_max * dt, b.dtype)
-        unravel = self._unravel
 
         def step(flat, inp):
-            st = unravel(flat)
+            st = packer.unpack(flat)
             t, q, qd, tau_last = inp[0], inp[1:1 + n], inp[1 + n:1 + 2 * n], inp[1 + 2 * n:]
             ok_in = jnp.isfinite(t) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
             qs, qds = jnp.where(ok_in, q, 0.0), jnp.where(ok_in, qd, 0.0)
@@ -134,11 +198,11 @@ class RealTimeController:
             tau = jnp.where(ok_tau, tau_c, tau_last)
             tau = jnp.clip(tau, tau_last - dtau, tau_last + dtau)
             tau = jnp.clip(tau, -tau_max, tau_max)
-            new_flat = ravel_pytree(_commit_applied(st_new, tau))[0]  # one flattening per step
+            new_flat = packer.pack(_commit_applied(st_new, tau))  # one packing per step
             # the state may hold inf by design (ie_time before IE), never NaN
-            ok = ok_tau & ~jnp.any(jnp.isnan(new_flat))
+            ok = ok_tau & ~jnp.any(jnp.stack([jnp.any(jnp.isnan(c)) for c in new_flat]))
             tau = jnp.where(ok, tau, jnp.clip(tau_last, -tau_max, tau_max))
-            out_flat = jnp.where(ok, new_flat, flat)
+            out_flat = tuple(jnp.where(ok, c, c0) for c, c0 in zip(new_flat, flat))
             th = jnp.where(ok, info.theta_hat, st.theta_hat)
             diag = jnp.stack([ok.astype(tau.dtype), jnp.asarray(info.lambda_min, tau.dtype),
                               jnp.asarray(info.ie_time, tau.dtype)])
@@ -148,7 +212,8 @@ class RealTimeController:
         inp0 = jnp.zeros((1 + 3 * n,), b.dtype)
         t0 = time.perf_counter()
         self._step = jax.jit(step, donate_argnums=(0,)).lower(flat0, inp0).compile()
-        self._init = jax.jit(lambda q, qd: ravel_pytree(ctrl.init(g, jnp.asarray(0.0, b.dtype), q, qd, ref))[0]) \
+        self._init = jax.jit(lambda q, qd: packer.pack(_split_rings(ctrl.init(g, jnp.asarray(0.0, b.dtype), q, qd,
+                                                                               ref)))) \
             .lower(b.params.q0, b.params.qd0).compile()
         self.compile_s = time.perf_counter() - t0
         self._configured = True
@@ -170,7 +235,7 @@ class RealTimeController:
             raise RuntimeError("configure() first")
         q = jnp.asarray(np.asarray(q, float), self.dtype)
         qd = jnp.asarray(np.asarray(qd, float), self.dtype)
-        self._flat = self._init(q, qd)
+        self._state = self._init(q, qd)
         self._inp = np.zeros((1 + 3 * self.n,), dtype=np.dtype(self.dtype))
         self.last_tau = np.zeros(self.n, dtype=np.dtype(self.dtype))
         self.theta_hat = np.zeros(self.m)
@@ -195,7 +260,7 @@ class RealTimeController:
         inp[1:1 + n] = q
         inp[1 + n:1 + 2 * n] = qd
         inp[1 + 2 * n:] = self.last_tau
-        self._flat, out = self._step(self._flat, inp)
+        self._state, out = self._step(self._state, inp)
         out = np.asarray(out)
         tau = out[:n]
         ok = out[n] > 0.5

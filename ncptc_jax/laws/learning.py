@@ -73,6 +73,12 @@ class ExcitationState(NamedTuple):
     lam_win: scalar lambda_min of the current window; ie_time: first t with lam_bar >= sigma
     (inf if never);  U (m, m), s (m,): eigendecomposition of Gamma^1/2 Theta_bar Gamma^1/2
     kept for the learning step when refresh = 'block' (zeros otherwise).
+
+    The ring may also be held as K separate blocks, blocks_T a tuple of K (m, m) and
+    blocks_N of K (m,) arrays (`split_ring`): the real-time wrapper does so for small m, so
+    that no buffer of its compiled step exceeds 512 bytes and XLA:CPU runs the step
+    sequentially on the calling thread (README, Real-time control). excitation_step
+    computes the same numbers, bit for bit, in either layout (tested).
     """
 
     blocks_T: jax.Array
@@ -159,6 +165,34 @@ def excitation_init(m, K, dtype):
         lam_win=jnp.asarray(0.0, dtype), ie_time=jnp.asarray(jnp.inf, dtype), U=jnp.eye(m, dtype=dtype), s=zm)
 
 
+def split_ring(ex: ExcitationState) -> ExcitationState:
+    """The same state with its ring as K separate blocks (tuples; see ExcitationState)."""
+    if isinstance(ex.blocks_T, tuple):
+        return ex
+    K = ex.blocks_T.shape[0]
+    return ex._replace(blocks_T=tuple(ex.blocks_T[k] for k in range(K)),
+                       blocks_N=tuple(ex.blocks_N[k] for k in range(K)))
+
+
+def _ring_write(blocks, idx, wrap, new):
+    """blocks with slot idx set to `new` where wrap (else unchanged); either layout."""
+    if isinstance(blocks, tuple):
+        return tuple(jnp.where(wrap & (idx == k), new, b) for k, b in enumerate(blocks))
+    return blocks.at[idx].set(jnp.where(wrap, new, blocks[idx]))
+
+
+def _ring_sum_but(blocks, idx):
+    """Sum of all blocks minus slot idx; either layout, the same arithmetic (the sum in
+    slot order, then the subtraction)."""
+    if isinstance(blocks, tuple):
+        total, pick = blocks[0], blocks[0]
+        for k in range(1, len(blocks)):
+            total = total + blocks[k]
+            pick = jnp.where(idx == k, blocks[k], pick)
+        return total - pick
+    return jnp.sum(blocks, axis=0) - blocks[idx]
+
+
 IE_NORMS = ("trace", "scale")
 
 PARAM_SCALE_FLOOR = 1e-3  # relative to the largest parameter magnitude
@@ -239,7 +273,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     eigendecomposition (U, s) of Gamma^1/2 Theta_bar Gamma^1/2 is computed there once, so
     the implicit learning step costs O(m^2) per step (composite_update with `cache`).
     """
-    K = ex.blocks_T.shape[0]
+    K = len(ex.blocks_T) if isinstance(ex.blocks_T, tuple) else ex.blocks_T.shape[0]
     dT = dt * (Wf.T @ Wf)
     dN = dt * (Wf.T @ tauf)
     cur_T, cur_N = ex.cur_T + dT, ex.cur_N + dN
@@ -258,14 +292,14 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
 
     # the ring write is a per-step O(m^2) in-place update (selected by wrap), kept out of
     # the cond so that no branch passes the whole ring through
-    bT = ex.blocks_T.at[ex.idx].set(jnp.where(wrap, cur_T, ex.blocks_T[ex.idx]))
-    bN = ex.blocks_N.at[ex.idx].set(jnp.where(wrap, cur_N, ex.blocks_N[ex.idx]))
+    bT = _ring_write(ex.blocks_T, ex.idx, wrap, cur_T)
+    bN = _ring_write(ex.blocks_N, ex.idx, wrap, cur_N)
     idx = jnp.where(wrap, (ex.idx + 1) % K, ex.idx)
 
     def at_block_end():
         full_T, full_N = ex.sum_T + cur_T, ex.sum_N + cur_N  # the K completed blocks: the whole window
-        sum_T = jnp.sum(bT, axis=0) - bT[idx]  # the K - 1 most recent, summed exactly
-        sum_N = jnp.sum(bN, axis=0) - bN[idx]
+        sum_T = _ring_sum_but(bT, idx)  # the K - 1 most recent, summed exactly
+        sum_N = _ring_sum_but(bN, idx)
         # the window at a block end: the paper's per-step window has just dropped the
         # oldest block (K - 1 blocks); the block refresh takes the K completed ones
         if refresh == "step":
