@@ -105,7 +105,7 @@ class StatePacker:
     vectors of at most SMALL_BUFFER values (first fit, largest first): then no buffer of
     the compiled step exceeds 512 bytes, and jaxlib's CPU runtime runs the step's
     operations in order on the calling thread instead of handing them to its thread pool
-    (measured: the 2-link NCLPTC step 3-6x faster, README, Real-time control). Otherwise
+    (measured: the 2-link NCLPTC step about 5x faster, README, Real-time control). Otherwise
     one vector of the whole state, in leaf order (as jax.flatten_util.ravel_pytree)."""
 
     def __init__(self, st0, dtype, chunk: int | None = SMALL_BUFFER):
