@@ -69,12 +69,12 @@ def main():
     jax.config.update("jax_cpu_enable_async_dispatch", False)
     over = {k: _value(v) for k, v in (s.split("=", 1) for s in a.set)}
     fns = {}
-    rts = {"config": RealTimeController(config.load(a.config)).configure()}
+    cfg = config.load(a.config)
+    rts = {"config": RealTimeController(cfg).configure()}
     if over:
         rts["with --set"] = RealTimeController(config.load(a.config, overrides=over)).configure()
     for label, rt in rts.items():
         fns.update(_step_fns(rt, label))
-    cfg = config.load(a.config)
     for name in filter(None, a.controllers.split(",")):
         rts[name] = RealTimeController(cfg, name).configure()
         fns[f"{name}: compiled step, device input, no read-back"] = _step_fns(rts[name], name)[

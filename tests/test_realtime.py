@@ -136,7 +136,7 @@ def test_split_ring_and_packed_state_give_the_stacked_layouts_numbers_bit_for_bi
     assert isinstance(st_split.exc.blocks_T, tuple) and len(st_split.exc.blocks_T) == st.exc.blocks_T.shape[0]
     packer = realtime.StatePacker(st_split, jnp.float32)
     chunks = packer.pack(st_split)
-    assert len(chunks) > 1 and max(c.size for c in chunks) <= realtime.SMALL_BUFFER
+    assert packer.small and len(chunks) > 1 and max(c.nbytes for c in chunks) <= realtime.SMALL_BUFFER_BYTES
     for x, y in zip(jax.tree_util.tree_leaves(packer.unpack(chunks)), jax.tree_util.tree_leaves(st_split)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 

@@ -82,16 +82,22 @@ def safety_from_config(cfg) -> Safety:
                   rt.get("deadline") or None)
 
 
-SMALL_BUFFER = 128  # values of float32 (512 bytes): XLA:CPU's limit for sequential execution
+SMALL_BUFFER_BYTES = 512  # XLA:CPU's limit for sequential execution
+SMALL_BUFFER = 128  # values of float32 in SMALL_BUFFER_BYTES (64 of float64)
 
 
-def _split_rings(state):
-    """The controller state with every excitation ring of small blocks (m * m <=
-    SMALL_BUFFER) held as K separate blocks (learning.split_ring): the same numbers."""
+def _small(dtype) -> int:
+    """Values of `dtype` in SMALL_BUFFER_BYTES."""
+    return SMALL_BUFFER_BYTES // np.dtype(dtype).itemsize
+
+
+def _split_rings(state, limit: int = SMALL_BUFFER):
+    """The controller state with every excitation ring of small blocks (m * m <= limit
+    values) held as K separate blocks (learning.split_ring): the same numbers."""
     from ncptc_jax.laws import learning
 
     def f(x):
-        if isinstance(x, learning.ExcitationState) and x.cur_T.size <= SMALL_BUFFER:
+        if isinstance(x, learning.ExcitationState) and x.cur_T.size <= limit:
             return learning.split_ring(x)
         return x
 
@@ -101,14 +107,15 @@ def _split_rings(state):
 class StatePacker:
     """A controller state as a tuple of vectors of one dtype, and back.
 
-    When every array of the state has at most SMALL_BUFFER values, they are packed into
-    vectors of at most SMALL_BUFFER values (first fit, largest first): then no buffer of
+    When every array of the state has at most `chunk` values (512 bytes of `dtype`), they
+    are packed into vectors of at most `chunk` values (first fit, largest first): then no buffer of
     the compiled step exceeds 512 bytes, and jaxlib's CPU runtime runs the step's
     operations in order on the calling thread instead of handing them to its thread pool
     (measured: the 2-link NCLPTC step about 5x faster, README, Real-time control). Otherwise
     one vector of the whole state, in leaf order (as jax.flatten_util.ravel_pytree)."""
 
-    def __init__(self, st0, dtype, chunk: int | None = SMALL_BUFFER):
+    def __init__(self, st0, dtype, chunk: int | None = None):
+        chunk = _small(dtype) if chunk is None else chunk
         leaves, self.treedef = jax.tree_util.tree_flatten(st0)
         self.shapes = [np.shape(x) for x in leaves]
         self.dtypes = [jnp.asarray(x).dtype for x in leaves]
@@ -128,6 +135,7 @@ class StatePacker:
             self.bins = bins
         else:
             self.bins = [list(range(len(leaves)))]
+        self.small = bool(chunk) and bool(sizes) and max(sizes) <= chunk
         self.sizes = sizes
 
     def pack(self, state):
@@ -179,7 +187,12 @@ class RealTimeController:
         self.dt = float(b.scenario.dt)
         self.dtype = b.dtype
         self.n = int(b.params.q0.shape[0])
-        st0 = _split_rings(ctrl.init(g, jnp.asarray(0.0, b.dtype), b.params.q0, b.params.qd0, ref))
+        st0 = ctrl.init(g, jnp.asarray(0.0, b.dtype), b.params.q0, b.params.qd0, ref)
+        # split the rings only where that makes every array small (else one vector, stacked)
+        lim = _small(b.dtype)
+        split = StatePacker(_split_rings(st0, lim), b.dtype).small
+        layout = (lambda st: _split_rings(st, lim)) if split else (lambda st: st)
+        st0 = layout(st0)
         packer = self.packer = StatePacker(st0, b.dtype)
         flat0 = packer.pack(st0)
         self.m = int(self.step_info_size(st0))
@@ -212,8 +225,7 @@ class RealTimeController:
         inp0 = jnp.zeros((1 + 3 * n,), b.dtype)
         t0 = time.perf_counter()
         self._step = jax.jit(step, donate_argnums=(0,)).lower(flat0, inp0).compile()
-        self._init = jax.jit(lambda q, qd: packer.pack(_split_rings(ctrl.init(g, jnp.asarray(0.0, b.dtype), q, qd,
-                                                                               ref)))) \
+        self._init = jax.jit(lambda q, qd: packer.pack(layout(ctrl.init(g, jnp.asarray(0.0, b.dtype), q, qd, ref)))) \
             .lower(b.params.q0, b.params.qd0).compile()
         self.compile_s = time.perf_counter() - t0
         self._configured = True
