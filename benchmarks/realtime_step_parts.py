@@ -10,7 +10,8 @@ latency of
     operations: what that many operations cost on their own),
 each back to back for `--calls` calls per round (no physics, no pacing), median over the
 rounds of each round's p50 and p99 [us], Python's garbage collector paused as in
-`run_loop`. With --set, the config with those overrides is timed beside the config itself,
+`run_loop`; for a learning controller's config also the median of its block-end steps
+(the excitation window's branch, one call in block_steps). With --set, the config with those overrides is timed beside the config itself,
 in the same rounds; with --controllers, the compiled steps of other controllers on the
 same config too.
 
@@ -101,7 +102,18 @@ def main():
         chain_c(cx, cA).block_until_ready()
 
     fns.update({"trivial compiled call": trivial, "compiled chain of 200 small operations": chain200})
+    # the excitation block's last step (its lax.cond branch: ring sums, the lambda_min
+    # monitor): every block_steps-th call of each of a config's three step forms, since
+    # they advance one state by a multiple of block_steps per round (activate resets it)
+    bsteps = {}
+    for label, rt in rts.items():
+        bs = getattr(rt.ctrl, "block_steps", None)
+        if bs and a.calls % bs == 0 and label in ("config", "with --set"):
+            for name in fns:
+                if name.startswith(f"{label}: "):
+                    bsteps[name] = bs
     per_round = {k: [] for k in fns}
+    block_end = {k: [] for k in bsteps}
     pc = time.perf_counter
     gc.collect()
     gc.freeze()
@@ -114,13 +126,19 @@ def main():
                 fn(k)
                 lat[k] = pc() - t0
             per_round[name].append(np.percentile(lat[a.calls // 10:] * 1e6, [50, 99]).tolist())
+            if name in bsteps:
+                bs = bsteps[name]
+                block_end[name].append(float(np.median(lat[bs - 1::bs] * 1e6)))
     rows = {}
     for name, v in per_round.items():
         arr = np.asarray(v)
         rows[name] = {"p50_us_median": float(np.median(arr[:, 0])), "p99_us_median": float(np.median(arr[:, 1])),
                       "p50_us_rounds": arr[:, 0].round(1).tolist(), "p99_us_rounds": arr[:, 1].round(1).tolist()}
+        if name in block_end:
+            rows[name]["block_end_p50_us_median"] = float(np.median(block_end[name]))
         print(f"{name:60s} p50 {rows[name]['p50_us_median']:7.1f} us  p99 {rows[name]['p99_us_median']:7.1f} us"
-              f"   (p50 per round {' '.join('%.0f' % x for x in arr[:, 0])})")
+              f"   (p50 per round {' '.join('%.0f' % x for x in arr[:, 0])})"
+              + (f"  block end p50 {rows[name]['block_end_p50_us_median']:.0f} us" if name in block_end else ""))
     ops = {}
     for label, rt in rts.items():
         txt = rt._step.as_text()

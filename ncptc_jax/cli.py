@@ -128,14 +128,40 @@ def cmd_compare(args):
     return 0
 
 
+def _host_settings(args):
+    """realtime.HostSettings from the command line, validated with the loop's numbers
+    (ConfigError naming the flag)."""
+    import math
+
+    from ncptc_jax.app import realtime
+    from ncptc_jax.app.config import ConfigError
+
+    for flag, v in (("--warm-us", args.warm_us), ("--spin-us", args.spin_us)):
+        if math.isnan(v) or v < 0 or (flag == "--warm-us" and v == math.inf):
+            raise ConfigError(flag, f"{v!r}: must be a number >= 0 [us]")
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise ConfigError("--seconds", f"{args.seconds!r}: must be a finite number > 0")
+    dma = None if args.cpu_dma_latency_us < 0 else args.cpu_dma_latency_us
+    hs = realtime.HostSettings(cpu_dma_latency_us=dma, cpu=args.cpu, priority=args.rt_priority, mlock=args.mlock)
+    flags = {"cpu_dma_latency_us": "--cpu-dma-latency-us", "cpu": "--cpu", "priority": "--rt-priority",
+             "mlock": "--mlock"}
+    try:
+        return hs.validate()
+    except ValueError as exc:
+        field = str(exc).split(" ", 1)[0]
+        raise ConfigError(flags.get(field, field), str(exc).split(": ", 1)[-1]) from None
+
+
 def cmd_realtime(args):
     """A wall-clock loop at the config's control period with MuJoCo's C engine as the robot
     (realtime.run_loop): latency.json, metrics.json, trajectory.npz, figures/latency.png."""
+    import dataclasses
     import os
     import platform
 
     if args.controller is not None:
         _check_controllers([args.controller])
+    hs = _host_settings(args)  # checked before anything is built
     cfg = _load(args.config)
     if "XLA_FLAGS" not in os.environ:  # read when the CPU client starts (no computation has run yet)
         from ncptc_jax.app.realtime import single_thread_cpu_flags
@@ -154,13 +180,19 @@ def cmd_realtime(args):
     warnings = _warn(cfg, [name])
     rt = realtime.RealTimeController(cfg, name).configure()
     probe = realtime.host_probe()  # the host's own latency, beside the loop's
-    rec = realtime.run_loop(rt, args.seconds, paced=not args.unpaced, spin_us=args.spin_us)
+    with realtime.host_settings(hs) as applied:
+        rec = realtime.run_loop(rt, args.seconds, paced=not args.unpaced, spin_us=args.spin_us, warm_us=args.warm_us)
+    for k, v in applied.items():
+        if v != "applied":
+            print(f"warning: host setting {k}: {v}", file=sys.stderr)
     st = rt.stats()
     dev = jax.devices()[0]
     lat = {**st, "controller": name, "config": cfg["_path"], "paced": not args.unpaced, "compile_s": rt.compile_s,
            "device": f"{dev.platform}: {dev.device_kind}", "host": platform.processor() or platform.machine(),
-           "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "spin_us": args.spin_us,
+           "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "spin_us": args.spin_us, "warm_us": args.warm_us,
+           "host_settings": {**dataclasses.asdict(hs), "applied": applied},
            "late_start_p99_us": float(np.percentile(rec["late_us"], 99)) if not args.unpaced else None,
+           **(realtime.response_stats(rec["late_us"], rt.latencies_us(), rt.dt) if not args.unpaced else {}),
            "host_probe": probe}
     met, _ = realtime.loop_metrics(rt, rec)
     met.update(controller=name, warnings=warnings, plant="mujoco C mj_step (realtime loop)")
@@ -248,6 +280,17 @@ def main(argv=None):
     p.add_argument("--unpaced", action="store_true", help="as fast as possible (no wall-clock pacing)")
     p.add_argument("--spin-us", type=float, default=200.0,
                    help="busy-wait this long before each period instead of sleeping (>= the period: never sleep)")
+    p.add_argument("--warm-us", type=float, default=100.0,
+                   help="run the step once on a scratch state this long before each period, keeping it in the "
+                        "CPU's caches: best a little over its own duration (latency.json: prewarm_p50_us) "
+                        "(realtime.RealTimeController.prewarm; 0: off; at most --spin-us; default 100)")
+    p.add_argument("--cpu-dma-latency-us", type=int, default=0,
+                   help="PM QoS request held for the loop (/dev/cpu_dma_latency): CPUs skip idle states slower to "
+                        "wake than this [us]; -1: none (default 0; realtime.HostSettings)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the loop's thread to this CPU")
+    p.add_argument("--rt-priority", type=int, default=None,
+                   help="run the loop's thread SCHED_FIFO at this priority, 1..99 (root or CAP_SYS_NICE)")
+    p.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall)")
     p.set_defaults(fn=cmd_realtime)
     p = sub.add_parser("tune", parents=[common], help="tune gains by gradients through batched rollouts")
     p.add_argument("config")

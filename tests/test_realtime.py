@@ -32,6 +32,73 @@ def test_unpaced_loop_equals_the_mjx_rollout(case1_rt):
     assert met["param_error_final"] == pytest.approx(ref["param_error_final"], rel=1e-6)
     st = rt.stats()
     assert st["steps"] == 300 and st["bad_steps_total"] == 0 and st["fault"] is None
+    # the wrapper's monitor solves with LAPACK, the rollout's with the Jacobi sweeps
+    assert rt.monitor_eigh == "lapack" and b.scenario.controller.monitor_eigh == "auto"
+    lam_loop, lam_roll = rec["lambda_min"], np.asarray(traj.record.lambda_min)
+    assert np.max(lam_roll) > 1e-6  # block ends were monitored (0.3 s of regulation: little excitation)
+    np.testing.assert_allclose(lam_loop, lam_roll, rtol=1e-6, atol=1e-12)
+
+
+def test_prewarm_leaves_the_controller_unchanged(case1_rt):
+    """A scratch step before each period (run_loop's warm_us): the same torques, state and
+    reports bit for bit as without; the prewarm's own time is reported apart."""
+    cfg, rt = case1_rt
+    q0, qd0 = np.asarray(rt.built.params.q0), np.asarray(rt.built.params.qd0)
+    out = []
+    for warm in (False, True):
+        rt.activate(q0, qd0)
+        taus, lams = [], []
+        for k in range(150):  # one block end (100 steps) inside
+            if warm:
+                rt.prewarm()
+            q = q0 + 0.05 * np.sin(3.0 * k * rt.dt + np.arange(2))
+            taus.append(rt.update(k * rt.dt, q, qd0).copy())
+            lams.append(rt.lambda_min)
+        st = rt.stats()
+        out.append((np.array(taus), np.array(lams), rt.theta_hat.copy(), st))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    np.testing.assert_array_equal(out[0][2], out[1][2])
+    assert out[1][3]["steps"] == 150 and out[1][3]["prewarm_calls"] == 150 and "prewarm_calls" not in out[0][3]
+    assert 0 < out[1][3]["prewarm_p50_us"] <= out[1][3]["prewarm_p99_us"]
+    rt.deactivate()
+
+
+def test_host_settings_apply_and_restore():
+    """HostSettings for the loop's thread: applied (or reported as not applied, with the
+    reason) inside the block, the thread's affinity and scheduler restored after; bad
+    values are refused naming the field and the range."""
+    import os
+
+    cpus0, pol0 = os.sched_getaffinity(0), os.sched_getscheduler(0)
+    cpu = min(cpus0)
+    hs = realtime.HostSettings(cpu_dma_latency_us=0, cpu=cpu, priority=10, mlock=True)
+    with realtime.host_settings(hs) as applied:
+        assert set(applied) == {"cpu_dma_latency_us", "cpu", "priority", "mlock"}
+        for v in applied.values():
+            assert v == "applied" or v.startswith("not applied: ")
+        assert applied["cpu"] == "applied" and os.sched_getaffinity(0) == {cpu}
+        if applied["priority"] == "applied":
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 10
+    assert os.sched_getaffinity(0) == cpus0 and os.sched_getscheduler(0) == pol0
+    with realtime.host_settings(realtime.HostSettings(cpu_dma_latency_us=None)) as applied:
+        assert applied == {}
+    for kw, field in ((dict(cpu=os.cpu_count()), "cpu"), (dict(priority=0), "priority"),
+                      (dict(priority=100), "priority"), (dict(cpu_dma_latency_us=-1), "cpu_dma_latency_us"),
+                      (dict(mlock="yes"), "mlock"), (dict(cpu=1.5), "cpu")):
+        with pytest.raises(ValueError, match=rf"^{field} = .*must be"):
+            realtime.HostSettings(**kw).validate()
+
+
+def test_realtime_command_refuses_bad_loop_flags_before_building(capsys):
+    from ncptc_jax.cli import main
+
+    for argv, flag in ((["--rt-priority", "120"], "--rt-priority"), (["--cpu", "-1"], "--cpu"),
+                       (["--warm-us", "-5"], "--warm-us"), (["--warm-us", "inf"], "--warm-us"),
+                       (["--spin-us", "nan"], "--spin-us"), (["--seconds", "0"], "--seconds")):
+        assert main(["realtime", str(RT_CONFIG), *argv]) == 2
+        err = capsys.readouterr().err
+        assert f"{flag}:" in err and "must be" in err
 
 
 def test_bad_measurements_never_reach_the_torque(case1_rt):
@@ -91,6 +158,9 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     for k in ("steps", "misses", "p50_us", "p99_us", "p999_us", "max_us"):
         assert k in lat
     assert lat["steps"] == 200
+    hs = lat["host_settings"]  # the defaults: a PM QoS request and a prewarm before each period
+    assert hs["cpu_dma_latency_us"] == 0 and set(hs["applied"]) == {"cpu_dma_latency_us"}
+    assert lat["warm_us"] == 100.0 and 0 < lat["prewarm_calls"] <= 200
     probe = lat["host_probe"]  # the host's own latency, recorded beside the loop's
     assert set(probe) == {"call_p50_us", "call_p99_us", "call_p999_us", "python_p50_us", "python_p99_us"}
     assert 0 < probe["call_p50_us"] <= probe["call_p99_us"] <= probe["call_p999_us"]

@@ -113,6 +113,10 @@ COMMON: dict[str, dict[str, tuple]] = {
         "theta_hat0": ("vec", [], None), "box": ("float", 10.0, POS),
         "lower": ("str", "zero", ("zero", "symmetric")), "learn": ("bool", True, None),
         "monitor": ("bool", True, None), "eigh": ("str", "lapack", ("lapack", "jacobi")),
+        # the monitor's lambda_min solver (learning.excitation_step): "auto" = the fused
+        # Jacobi sweeps for m <= 16, LAPACK above, and LAPACK in the real-time wrapper
+        # (realtime.RealTimeController: one environment, one library call at a time)
+        "monitor_eigh": ("str", "auto", ("auto", "jacobi", "lapack")),
         "refresh": ("str", "step", ("step", "block")),
         # the IE test's excitation level (learning.lambda_min_normalised, docs/method.md §12.13):
         # "trace" lambda_min(D Theta D) / mean eigenvalue, in [0, 1], the same meaning on any

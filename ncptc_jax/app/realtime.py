@@ -35,6 +35,7 @@ RK4 at the control period), paced by the wall clock or as fast as possible; the 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -179,8 +180,16 @@ class RealTimeController:
 
     # ------------------------------------------------------------------ lifecycle
     def configure(self):
-        """Build the controller, compile the step for one environment, warm it up."""
-        b = _build.build(self.cfg, self.name)
+        """Build the controller, compile the step for one environment, warm it up.
+        learning.monitor_eigh = "auto" becomes "lapack" here (the learning controllers'
+        lambda_min monitor): one environment's step runs one library call at a time, and
+        LAPACK's syevd is cheaper per call than the fused Jacobi sweeps (measured on the
+        2-core CPU: the 2-link block-end step 69-110 -> 43-59 us, README, Real-time control)."""
+        cfg = self.cfg
+        if (cfg.get("learning") or {}).get("monitor_eigh", "auto") == "auto" and "learning" in cfg:
+            cfg = {**cfg, "learning": {**cfg["learning"], "monitor_eigh": "lapack"}}
+        self.monitor_eigh = (cfg.get("learning") or {}).get("monitor_eigh")
+        b = _build.build(cfg, self.name)
         self.built = b
         ctrl, g, ref = b.scenario.controller, b.params.gains, b.params.ref
         self.ctrl, self.gains, self.ref = ctrl, g, ref
@@ -249,6 +258,11 @@ class RealTimeController:
         qd = jnp.asarray(np.asarray(qd, float), self.dtype)
         self._state = self._init(q, qd)
         self._inp = np.zeros((1 + 3 * self.n,), dtype=np.dtype(self.dtype))
+        # prewarm's scratch state: its step counter advances with the real one (one prewarm
+        # per period), so it takes the block-end branch in the same periods
+        self._scratch = self._init(q, qd)
+        self._scratch_inp = np.zeros_like(self._inp)
+        self._scratch_inp[1:1 + self.n] = np.asarray(q, float)
         self.last_tau = np.zeros(self.n, dtype=np.dtype(self.dtype))
         self.theta_hat = np.zeros(self.m)
         self.lambda_min = 0.0
@@ -256,6 +270,7 @@ class RealTimeController:
         self.fault = None
         self.bad_steps = 0
         self._lat = []
+        self._warm_lat = []
         self._bad_total = 0
         self.active = True
 
@@ -292,6 +307,26 @@ class RealTimeController:
         self._lat.append(time.perf_counter() - t0)
         return tau
 
+    def prewarm(self):
+        """Run the compiled step once on a scratch state, shortly before a period starts:
+        the step's code and the runtime's call path are then in the CPU's caches when
+        `update` comes. The controller's state, outputs and deadline account are not
+        touched. On the README's VM a step after 150 us or more of idle time (sleeping or
+        spinning) ran about twice as slow as back to back; calling this so that it ends
+        just before the period (100 us ahead for the 2-link step) took the paced step's
+        median from 142-169 to 83-97 us sleeping and from 87-103 to 58-67 us spinning
+        (`run_loop(warm_us=...)`, benchmarks/realtime_loop_settings.py, README,
+        Real-time control). It costs one more step of CPU time per period, and when the
+        host is slow it runs long and delays the period's start (see the README's
+        response figures); stats() reports its own duration (prewarm_p50_us), the lead
+        to choose."""
+        if not self.active:
+            return
+        t0 = time.perf_counter()
+        self._scratch, out = self._step(self._scratch, self._scratch_inp)
+        np.asarray(out)
+        self._warm_lat.append(time.perf_counter() - t0)
+
     def deactivate(self):
         self.active = False
 
@@ -306,7 +341,10 @@ class RealTimeController:
                 "misses": int(np.sum(lat > dl)), "miss_fraction": float(np.mean(lat > dl)),
                 "p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
                 "p999_us": float(np.percentile(lat, 99.9)), "max_us": float(lat.max()),
-                "mean_us": float(lat.mean()), "bad_steps_total": int(self._bad_total), "fault": self.fault}
+                "mean_us": float(lat.mean()), "bad_steps_total": int(self._bad_total), "fault": self.fault,
+                **({"prewarm_calls": len(self._warm_lat),
+                    "prewarm_p50_us": float(np.percentile(self._warm_lat, 50) * 1e6),
+                    "prewarm_p99_us": float(np.percentile(self._warm_lat, 99) * 1e6)} if self._warm_lat else {})}
 
     def latencies_us(self) -> np.ndarray:
         return np.asarray(self._lat) * 1e6
@@ -345,6 +383,111 @@ def host_probe(seconds: float = 1.0) -> dict:
             "python_p99_us": float(np.percentile(py, 99))}
 
 
+def response_stats(late_us, latency_us, period_s) -> dict:
+    """What a robot sees of a paced loop: per period, the torque is ready `late + compute`
+    after the period's start (late: how late the period started, run_loop's late_us;
+    compute: update's time) [us]. p50, p99, p99.9 and the periods whose torque was ready
+    after the period ended (`response_misses`)."""
+    r = np.asarray(late_us, float) + np.asarray(latency_us, float)
+    return {"response_p50_us": float(np.percentile(r, 50)), "response_p99_us": float(np.percentile(r, 99)),
+            "response_p999_us": float(np.percentile(r, 99.9)), "response_misses": int(np.sum(r > period_s * 1e6))}
+
+
+# ----------------------------------------------------------------------------- the loop's host
+@dataclasses.dataclass
+class HostSettings:
+    """Operating-system settings of the loop's thread, the ones a real-time Linux loop
+    takes (cyclictest's --latency, --affinity, --priority, --mlockall; libfranka's
+    realtime_config), each applied for the loop and restored after (`host_settings`).
+
+    cpu_dma_latency_us: a PM QoS request written to /dev/cpu_dma_latency (int >= 0 [us];
+        None: none): CPUs stay out of idle states whose wake-up takes longer, so a thread
+        that sleeps between periods wakes on a running core (0: the idle loop polls). The
+        default (0) is the setting that mattered on the README's VM (measured there: the
+        sleeping loop's median step 292-309 -> 142-169 us, p99 899-1162 -> 650-699 us;
+        benchmarks/realtime_loop_settings.py, README, Real-time control).
+    cpu: pin the loop's thread to this CPU (0 <= cpu < os.cpu_count(); None: any).
+    priority: run the loop's thread SCHED_FIFO at this priority (1..99; None: the normal
+        scheduler). Needs root or CAP_SYS_NICE; do not combine with spinning the whole
+        period (Linux throttles real-time threads to 95 % of each second by default).
+    mlock: lock the process's pages in memory (mlockall(MCL_CURRENT | MCL_FUTURE)).
+    A setting the process may not take (not root, no such device) is reported, not raised:
+    `host_settings` says what was applied."""
+
+    cpu_dma_latency_us: int | None = 0
+    cpu: int | None = None
+    priority: int | None = None
+    mlock: bool = False
+
+    def validate(self):
+        """Raise ValueError naming the field and its allowed range."""
+        import os
+
+        def _int(name, v, lo, hi):
+            if v is None:
+                return
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+                raise ValueError(f"{name} = {v!r}: must be an integer in [{lo}, {hi}] (or unset)")
+
+        _int("cpu_dma_latency_us", self.cpu_dma_latency_us, 0, 2 ** 31 - 1)
+        _int("cpu", self.cpu, 0, (os.cpu_count() or 1) - 1)
+        _int("priority", self.priority, 1, 99)
+        if not isinstance(self.mlock, bool):
+            raise ValueError(f"mlock = {self.mlock!r}: must be true or false")
+        return self
+
+
+@contextlib.contextmanager
+def host_settings(hs: HostSettings | None = None):
+    """Apply HostSettings to the calling thread for the block; restore them after.
+    Yields a dict: setting -> "applied" or "not applied: <reason>" (recorded in
+    latency.json by `ncptc realtime`)."""
+    import ctypes
+    import os
+    import struct
+
+    hs = (hs or HostSettings()).validate()
+    done, undo = {}, []
+    if hs.cpu_dma_latency_us is not None:
+        try:  # the request holds while the file stays open
+            fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(fd, struct.pack("i", int(hs.cpu_dma_latency_us)))
+            undo.append(lambda: os.close(fd))
+            done["cpu_dma_latency_us"] = "applied"
+        except OSError as e:
+            done["cpu_dma_latency_us"] = f"not applied: {e.strerror or e}"
+    if hs.cpu is not None:
+        try:
+            was = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {int(hs.cpu)})
+            undo.append(lambda: os.sched_setaffinity(0, was))
+            done["cpu"] = "applied"
+        except (OSError, AttributeError) as e:
+            done["cpu"] = f"not applied: {e}"
+    if hs.priority is not None:
+        try:
+            pol, par = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(hs.priority)))
+            undo.append(lambda: os.sched_setscheduler(0, pol, par))
+            done["priority"] = "applied"
+        except (OSError, AttributeError) as e:
+            done["priority"] = f"not applied: {e}"
+    if hs.mlock:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.mlockall(3) != 0:  # MCL_CURRENT | MCL_FUTURE
+                raise OSError(ctypes.get_errno(), os.strerror(ctypes.get_errno()))
+            undo.append(libc.munlockall)
+            done["mlock"] = "applied"
+        except (OSError, AttributeError) as e:
+            done["mlock"] = f"not applied: {e}"
+    try:
+        yield done
+    finally:
+        for f in reversed(undo):
+            f()
+
+
 # ----------------------------------------------------------------------------- the loop
 def mujoco_robot(cfg, built):
     """(MjModel, MjData) of the configured arm for MuJoCo's C engine, at the built initial state."""
@@ -361,31 +504,38 @@ def mujoco_robot(cfg, built):
 
 
 def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us: float = 200.0,
-             gc_off: bool = True):
+             gc_off: bool = True, warm_us: float = 0.0):
     """Close the loop with MuJoCo's C engine as the robot: each period read q, qd; call the
     controller; apply tau (qfrc_applied); mj_step. Paced: each period starts at
     t0 + k dt on the wall clock (sleep, then a short spin for the last `spin_us`); a late
-    step starts the next one at once. gc_off: Python's cyclic garbage collector is frozen
+    step starts the next one at once. warm_us > 0 (paced only): `rt.prewarm()` is called
+    once `warm_us` before each period starts, inside the spun part (so at most spin_us;
+    best a little over the prewarm's own duration, so that it ends just before the period;
+    the command line's default is 100 us). gc_off: Python's cyclic garbage collector is frozen
     and paused for the loop and restored after (the usual practice in a Python real-time
     loop: a collection inside a period is a latency spike).
     Returns the recorded arrays (dict of numpy)."""
     import gc
 
+    if warm_us < 0 or not math.isfinite(warm_us):
+        raise ValueError(f"warm_us = {warm_us!r}: must be a finite number >= 0 [us]")
+    if spin_us < 0 or math.isnan(spin_us):
+        raise ValueError(f"spin_us = {spin_us!r}: must be >= 0 [us]")
     if not gc_off:
-        return _run_loop(rt, seconds, paced, spin_us)
+        return _run_loop(rt, seconds, paced, spin_us, warm_us)
     was = gc.isenabled()
     gc.collect()
     gc.freeze()
     gc.disable()
     try:
-        return _run_loop(rt, seconds, paced, spin_us)
+        return _run_loop(rt, seconds, paced, spin_us, warm_us)
     finally:
         gc.unfreeze()
         if was:
             gc.enable()
 
 
-def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float):
+def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float, warm_us: float):
     import mujoco
 
     m, d = mujoco_robot(rt.cfg, rt.built)
@@ -399,6 +549,7 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
     rec["t"] = np.arange(steps) * dt
     rec["late_us"] = np.zeros(steps)
     rt.activate(d.qpos.copy(), d.qvel.copy())
+    warm = min(warm_us, spin_us) * 1e-6
     start = time.perf_counter()
     for k in range(steps):
         if paced:
@@ -406,6 +557,10 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
             now = time.perf_counter()
             if target - now > spin_us * 1e-6:
                 time.sleep(target - now - spin_us * 1e-6)
+            if warm > 0 and time.perf_counter() < target - warm:
+                while time.perf_counter() < target - warm:
+                    pass
+                rt.prewarm()
             while time.perf_counter() < target:
                 pass
             rec["late_us"][k] = (time.perf_counter() - target) * 1e6

@@ -117,12 +117,12 @@ def learning_gains(ctx, Gamma=None):
 
 def window_options(ctx) -> dict:
     """The static options of the excitation window from `[learning]` (t_d, blocks, freeze,
-    eigh, refresh, ie_norm), as keyword arguments of a learning controller. freeze = "never"
+    eigh, refresh, ie_norm, monitor_eigh), as keyword arguments of a learning controller. freeze = "never"
     is the law's "fixed" with T_e = inf in the gains (`learning_gains`)."""
     lc = ctx.cfg["learning"]
     freeze = "fixed" if lc["freeze"] == "never" else lc["freeze"]  # "never": "fixed" at T_e = inf (learning_gains)
     return dict(t_d=lc["t_d"], blocks=lc["blocks"], freeze=freeze, eigh=lc["eigh"], refresh=lc["refresh"],
-                ie_norm=lc["ie_normalisation"])
+                ie_norm=lc["ie_normalisation"], monitor_eigh=lc["monitor_eigh"])
 
 
 def damping_floor(k0, k0_dt_max, dt, n):

@@ -86,7 +86,7 @@ def _implicit_data_step(ctrl, Gamma, theta_b, exc, c, quadratic: bool):
 @dataclasses.dataclass(frozen=True)
 class _CompositeData:
     """Shared structure of the learning baselines: the excitation window's static options
-    (learning: t_d, blocks, freeze, eigh, refresh, ie_norm; base.window_options) and the
+    (learning: t_d, blocks, freeze, eigh, refresh, ie_norm, monitor_eigh; base.window_options) and the
     initial state."""
 
     arm: Any
@@ -97,6 +97,7 @@ class _CompositeData:
     eigh: str = "lapack"
     refresh: str = "step"
     ie_norm: str = "trace"
+    monitor_eigh: str = "auto"
 
     @property
     def block_steps(self):
@@ -121,7 +122,7 @@ def _cl_data(ctrl, lg, st: CLState, t, q, qd):
     filt = learning.filter_advance(lg.a, ctrl.dt, st.filt, Y1, Y2)
     Wf = learning.filtered_regressor(lg.a, filt, Y1)
     exc = learning.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True,
-                            refresh=ctrl.refresh, step_eigh=ctrl.eigh, ie_norm=ctrl.ie_norm)
+                            ctrl.monitor_eigh, refresh=ctrl.refresh, step_eigh=ctrl.eigh, ie_norm=ctrl.ie_norm)
     return filt, exc
 
 

@@ -66,8 +66,9 @@ class NCLPTC:
     blocks: K of the excitation ring;  switch: 'sat' | 'tanh' | 'softsat';  learning_step:
     'implicit' | 'explicit';  freeze: 'fixed' | 'best';  learn: False freezes theta_hat
     (pure predefined-time control with a fixed model);  monitor: compute lambda_min each step;
-    eigh: 'lapack' | 'jacobi', the eigensolver of the learning step (linalg; the monitor's
-    lambda_min always uses the fused Jacobi sweep);  refresh: 'step' (Theta_bar follows the
+    eigh: 'lapack' | 'jacobi', the eigensolver of the learning step (linalg);  monitor_eigh:
+    'auto' | 'jacobi' | 'lapack', the monitor's lambda_min solver (learning.excitation_step;
+    auto: fused Jacobi sweeps for m <= 16);  refresh: 'step' (Theta_bar follows the
     window every step, eq. 25) | 'block' (refreshed once per excitation block, with the
     learning step's eigendecomposition: no eigensolve in the other steps; learning.py);
     recovery: 'reinit' (a joint whose error leaves its bounds gets a restarted performance
@@ -88,6 +89,7 @@ class NCLPTC:
     refresh: str = "step"
     recovery: str = "reinit"
     ie_norm: str = "trace"
+    monitor_eigh: str = "auto"
     name: str = "nclptc"
     learns: bool = True
 
@@ -118,8 +120,8 @@ class NCLPTC:
             Wf = learning.filtered_regressor(g.learn.a, filt, Y1)
         with jax.named_scope("nclptc_learning"):
             exc = learning.excitation_step(g.learn, st.exc, Wf, filt.tauf, t, dt, self.block_steps,
-                                    self.freeze, self.monitor, refresh=self.refresh, step_eigh=self.eigh,
-                                    ie_norm=self.ie_norm)
+                                    self.freeze, self.monitor, self.monitor_eigh, refresh=self.refresh,
+                                    step_eigh=self.eigh, ie_norm=self.ie_norm)
             if self.learn:
                 theta_hat, _ = learning.composite_update(g.learn, st.theta_hat, exc.Theta_bar, exc.N_bar, Y,
                                                   sl.sigma, dt, self.learning_step, self.eigh,

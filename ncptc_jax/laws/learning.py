@@ -279,10 +279,15 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     cur_T, cur_N = ex.cur_T + dT, ex.cur_N + dN
     count = ex.count + 1
     wrap = count >= block_steps
-    # the monitor's solver: the fused Jacobi sweeps for small m, LAPACK for large m (the
-    # sweeps cost milliseconds at m = 55); inside the cond it cannot run concurrently with
-    # the learning step's LAPACK call, which depends on the cond's outputs (two concurrent
-    # LAPACK eigensolves deadlocked jaxlib 0.10.2's CPU runtime, linalg.eigvalsh_min)
+    # the monitor's solver (`eigh`): 'auto' takes the fused Jacobi sweeps for small m and
+    # LAPACK for large m (the sweeps cost milliseconds at m = 55); inside the cond it cannot
+    # run concurrently with the learning step's LAPACK call, which depends on the cond's
+    # outputs (two concurrent LAPACK eigensolves deadlocked jaxlib 0.10.2's CPU runtime,
+    # linalg.eigvalsh_min). The real-time wrapper asks for 'lapack' (one environment, its
+    # step run in order on one thread): measured on the 2-core CPU, the 2-link block-end
+    # step 69-110 -> 43-59 us (README, Real-time control).
+    if eigh not in ("auto", "jacobi", "lapack"):
+        raise ValueError(f"eigh (the monitor's solver) must be 'auto', 'jacobi' or 'lapack', got {eigh!r}")
     mon = ("jacobi" if Wf.shape[-1] <= 16 else "lapack") if eigh == "auto" else eigh
     lam = lambda M: lambda_min_normalised(M, g.theta_scale, mon, ie_norm)
     if freeze not in ("fixed", "best"):
@@ -306,16 +311,17 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
             win_T, win_N = sum_T, sum_N
             if freeze == "fixed":
                 take = t < g.T_e
-                lam_win = lam(win_T) if monitor else ex.lam_win
+                Th = jnp.where(take, win_T, ex.Theta_bar)
+                if monitor:  # both matrices in one batched solve (half the sweeps' operations)
+                    lam_win, lam_bar = jax.vmap(lam)(jnp.stack([win_T, Th]))
+                else:
+                    lam_win, lam_bar = ex.lam_win, ex.lam_bar
             else:
                 lam_win = lam(win_T)
                 take = lam_win > ex.lam_bar
-            Th = jnp.where(take, win_T, ex.Theta_bar)
-            Nb = jnp.where(take, win_N, ex.N_bar)
-            if freeze == "best":
+                Th = jnp.where(take, win_T, ex.Theta_bar)
                 lam_bar = jnp.where(take, lam_win, ex.lam_bar)
-            else:
-                lam_bar = lam(Th) if monitor else ex.lam_bar
+            Nb = jnp.where(take, win_N, ex.N_bar)
             return jnp.zeros_like(cur_T), jnp.zeros_like(cur_N), sum_T, sum_N, Th, Nb, lam_bar, lam_win, ex.U, ex.s
         # refresh == "block": Theta_bar changes only here, so one eigensolve of the window
         # serves both lambda_min reports, and the learning step's eigendecomposition is
