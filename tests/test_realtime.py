@@ -72,9 +72,9 @@ def test_host_settings_apply_and_restore():
 
     cpus0, pol0 = os.sched_getaffinity(0), os.sched_getscheduler(0)
     cpu = min(cpus0)
-    hs = realtime.HostSettings(cpu_dma_latency_us=0, cpu=cpu, priority=10, mlock=True)
+    hs = realtime.HostSettings(cpu_dma_latency_us=0, cpu=cpu, priority=10)  # mlock: below, in a small process
     with realtime.host_settings(hs) as applied:
-        assert set(applied) == {"cpu_dma_latency_us", "cpu", "priority", "mlock"}
+        assert set(applied) == {"cpu_dma_latency_us", "cpu", "priority"}
         for v in applied.values():
             assert v == "applied" or v.startswith("not applied: ")
         assert applied["cpu"] == "applied" and os.sched_getaffinity(0) == {cpu}
@@ -83,6 +83,24 @@ def test_host_settings_apply_and_restore():
     assert os.sched_getaffinity(0) == cpus0 and os.sched_getscheduler(0) == pol0
     with realtime.host_settings(realtime.HostSettings(cpu_dma_latency_us=None)) as applied:
         assert applied == {}
+    # mlockall locks every mapped page: in a fresh process (not the test process's gigabytes)
+    import subprocess
+    import sys
+
+    code = ("from ncptc_jax.app import realtime\n"
+            "def locked():\n"
+            "    return [l for l in open('/proc/self/status') if l.startswith('VmLck')][0].split()[1]\n"
+            "with realtime.host_settings(realtime.HostSettings(cpu_dma_latency_us=None, mlock=True)) as a:\n"
+            "    inside = locked()\n"
+            "print(a['mlock'], inside, locked())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    line = out.stdout.strip().splitlines()[-1]
+    if line.startswith("applied"):
+        _, inside, after = line.split()
+        assert int(inside) > 0 and int(after) == 0  # locked inside, unlocked after
+    else:
+        assert line.startswith("not applied: ")
     for kw, field in ((dict(cpu=os.cpu_count()), "cpu"), (dict(priority=0), "priority"),
                       (dict(priority=100), "priority"), (dict(cpu_dma_latency_us=-1), "cpu_dma_latency_us"),
                       (dict(mlock="yes"), "mlock"), (dict(cpu=1.5), "cpu")):
