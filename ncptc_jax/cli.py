@@ -148,8 +148,8 @@ def _host_settings(args):
     try:
         return hs.validate()
     except ValueError as exc:
-        field = str(exc).split(" ", 1)[0]
-        raise ConfigError(flags.get(field, field), str(exc).split(": ", 1)[-1]) from None
+        field = str(exc).split(" = ", 1)[0]  # "<field> = <value>: must be ..."
+        raise ConfigError(flags.get(field, field), str(exc)[len(field) + 3:]) from None
 
 
 def cmd_realtime(args):

@@ -184,7 +184,8 @@ class RealTimeController:
         learning.monitor_eigh = "auto" becomes "lapack" here (the learning controllers'
         lambda_min monitor): one environment's step runs one library call at a time, and
         LAPACK's syevd is cheaper per call than the fused Jacobi sweeps (measured on the
-        2-core CPU: the 2-link block-end step 69-110 -> 43-59 us, README, Real-time control)."""
+        2-core CPU, back to back: the 2-link block-end step 74 -> 43 us,
+        benchmarks/realtime_step_parts.py, README, Real-time control)."""
         cfg = self.cfg
         if (cfg.get("learning") or {}).get("monitor_eigh", "auto") == "auto" and "learning" in cfg:
             cfg = {**cfg, "learning": {**cfg["learning"], "monitor_eigh": "lapack"}}

@@ -285,7 +285,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     # outputs (two concurrent LAPACK eigensolves deadlocked jaxlib 0.10.2's CPU runtime,
     # linalg.eigvalsh_min). The real-time wrapper asks for 'lapack' (one environment, its
     # step run in order on one thread): measured on the 2-core CPU, the 2-link block-end
-    # step 69-110 -> 43-59 us (README, Real-time control).
+    # step 74 -> 43 us back to back (README, Real-time control).
     if eigh not in ("auto", "jacobi", "lapack"):
         raise ValueError(f"eigh (the monitor's solver) must be 'auto', 'jacobi' or 'lapack', got {eigh!r}")
     mon = ("jacobi" if Wf.shape[-1] <= 16 else "lapack") if eigh == "auto" else eigh
