@@ -14,14 +14,16 @@ Variants (name: pacing, prewarm, HostSettings fields):
                    (what `ncptc realtime` did before these options)
   spin             spin the whole period; no settings
   dma0             sleep; cpu_dma_latency_us = 0
-  dma0+warm        sleep; dma 0; `rt.prewarm()` 100 us before each period (the
-                   `ncptc realtime` defaults)
+  dma0+warm        sleep; dma 0; `rt.prewarm()` 100 us before each period
   dma0+warm150     the same, prewarm 150 us before each period
+  dma0+warmauto    the same, the prewarm's lead following its own time (warm_us="auto"):
+                   the `ncptc realtime` defaults
   sleep+warm       sleep; prewarm 100 us; no settings
   spin+warm        spin the whole period; prewarm 100 us; no settings
-  dma0+warm+cpu    the defaults, the thread pinned to the last CPU
-  dma0+warm+fifo   the defaults, SCHED_FIFO priority 80
-  dma0+warm+mlock  the defaults, mlockall
+  spin+warmauto    spin the whole period; prewarm lead "auto"; no settings
+  dma0+warm+cpu    dma 0, prewarm 100 us, the thread pinned to the last CPU
+  dma0+warm+fifo   dma 0, prewarm 100 us, SCHED_FIFO priority 80
+  dma0+warm+mlock  dma 0, prewarm 100 us, mlockall
   dma0+warm+cpu+fifo+mlock  all of them (cyclictest -m -a -p --latency=0, and prewarm)
 
 usage: XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1" \
@@ -48,8 +50,10 @@ VARIANTS = {  # name: (spin the whole period, prewarm, HostSettings fields)
     "dma0": (False, False, dict()),
     "dma0+warm": (False, True, dict()),
     "dma0+warm150": (False, 150.0, dict()),
+    "dma0+warmauto": (False, "auto", dict()),
     "sleep+warm": (False, True, NONE),
     "spin+warm": (True, True, NONE),
+    "spin+warmauto": (True, "auto", NONE),
     "dma0+warm+cpu": (False, True, dict(cpu=LAST)),
     "dma0+warm+fifo": (False, True, dict(priority=80)),
     "dma0+warm+mlock": (False, True, dict(mlock=True)),
@@ -59,7 +63,7 @@ VARIANTS = {  # name: (spin the whole period, prewarm, HostSettings fields)
 
 def _warm_us(w):
     """The prewarm lead of a variant [us]: True = 100 (the command line's default)."""
-    return 100.0 if w is True else float(w or 0.0)
+    return 100.0 if w is True else w if w == "auto" else float(w or 0.0)
 
 
 def _cpu_times():

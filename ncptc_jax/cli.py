@@ -136,9 +136,15 @@ def _host_settings(args):
     from ncptc_jax.app import realtime
     from ncptc_jax.app.config import ConfigError
 
-    for flag, v in (("--warm-us", args.warm_us), ("--spin-us", args.spin_us)):
-        if math.isnan(v) or v < 0 or (flag == "--warm-us" and v == math.inf):
-            raise ConfigError(flag, f"{v!r}: must be a number >= 0 [us]")
+    if args.warm_us != "auto":
+        try:
+            args.warm_us = float(args.warm_us)
+        except ValueError:
+            raise ConfigError("--warm-us", f"{args.warm_us!r}: must be 'auto' or a number >= 0 [us]") from None
+        if not math.isfinite(args.warm_us) or args.warm_us < 0:
+            raise ConfigError("--warm-us", f"{args.warm_us!r}: must be 'auto' or a finite number >= 0 [us]")
+    if math.isnan(args.spin_us) or args.spin_us < 0:
+        raise ConfigError("--spin-us", f"{args.spin_us!r}: must be a number >= 0 [us]")
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         raise ConfigError("--seconds", f"{args.seconds!r}: must be a finite number > 0")
     dma = None if args.cpu_dma_latency_us < 0 else args.cpu_dma_latency_us
@@ -280,10 +286,11 @@ def main(argv=None):
     p.add_argument("--unpaced", action="store_true", help="as fast as possible (no wall-clock pacing)")
     p.add_argument("--spin-us", type=float, default=200.0,
                    help="busy-wait this long before each period instead of sleeping (>= the period: never sleep)")
-    p.add_argument("--warm-us", type=float, default=100.0,
+    p.add_argument("--warm-us", default="auto",
                    help="run the step once on a scratch state this long before each period, keeping it in the "
-                        "CPU's caches: best a little over its own duration (latency.json: prewarm_p50_us) "
-                        "(realtime.RealTimeController.prewarm; 0: off; at most --spin-us; default 100)")
+                        "CPU's caches: 'auto' (default) follows the prewarm's own time so that it ends 30 us "
+                        "before the period; a number [us] is a fixed lead; 0: off; at most --spin-us "
+                        "(realtime.RealTimeController.prewarm, realtime.run_loop)")
     p.add_argument("--cpu-dma-latency-us", type=int, default=0,
                    help="PM QoS request held for the loop (/dev/cpu_dma_latency): CPUs skip idle states slower to "
                         "wake than this [us]; -1: none (default 0; realtime.HostSettings)")

@@ -108,11 +108,19 @@ def test_host_settings_apply_and_restore():
             realtime.HostSettings(**kw).validate()
 
 
+def test_run_loop_refuses_a_bad_prewarm_lead(case1_rt):
+    _, rt = case1_rt
+    for bad in (-1.0, float("nan"), float("inf"), "soon"):
+        with pytest.raises(ValueError, match="warm_us"):
+            realtime.run_loop(rt, 0.01, warm_us=bad)
+
+
 def test_realtime_command_refuses_bad_loop_flags_before_building(capsys):
     from ncptc_jax.cli import main
 
     for argv, flag in ((["--rt-priority", "120"], "--rt-priority"), (["--cpu", "-1"], "--cpu"),
                        (["--warm-us", "-5"], "--warm-us"), (["--warm-us", "inf"], "--warm-us"),
+                       (["--warm-us", "early"], "--warm-us"),
                        (["--spin-us", "nan"], "--spin-us"), (["--seconds", "0"], "--seconds")):
         assert main(["realtime", str(RT_CONFIG), *argv]) == 2
         err = capsys.readouterr().err
@@ -178,7 +186,10 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     assert lat["steps"] == 200
     hs = lat["host_settings"]  # the defaults: a PM QoS request and a prewarm before each period
     assert hs["cpu_dma_latency_us"] == 0 and set(hs["applied"]) == {"cpu_dma_latency_us"}
-    assert lat["warm_us"] == 100.0 and 0 < lat["prewarm_calls"] <= 200
+    assert lat["warm_us"] == "auto" and 0 < lat["prewarm_calls"] <= 200
+    for k in ("response_p50_us", "response_p99_us", "response_p999_us", "response_misses"):
+        assert k in lat
+    assert lat["response_p99_us"] >= lat["p50_us"]
     probe = lat["host_probe"]  # the host's own latency, recorded beside the loop's
     assert set(probe) == {"call_p50_us", "call_p99_us", "call_p999_us", "python_p50_us", "python_p99_us"}
     assert 0 < probe["call_p50_us"] <= probe["call_p99_us"] <= probe["call_p999_us"]

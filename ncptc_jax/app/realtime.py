@@ -319,8 +319,8 @@ class RealTimeController:
         (`run_loop(warm_us=...)`, benchmarks/realtime_loop_settings.py, README,
         Real-time control). It costs one more step of CPU time per period, and when the
         host is slow it runs long and delays the period's start (see the README's
-        response figures); stats() reports its own duration (prewarm_p50_us), the lead
-        to choose."""
+        response figures); run_loop(warm_us="auto") sets the lead from its measured
+        duration, and stats() reports that duration (prewarm_p50_us)."""
         if not self.active:
             return
         t0 = time.perf_counter()
@@ -504,6 +504,9 @@ def mujoco_robot(cfg, built):
     return m, d
 
 
+AUTO_MARGIN_S = 30e-6  # warm_us = "auto": the prewarm is meant to end this long before the period
+
+
 def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us: float = 200.0,
              gc_off: bool = True, warm_us: float = 0.0):
     """Close the loop with MuJoCo's C engine as the robot: each period read q, qd; call the
@@ -511,15 +514,18 @@ def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us
     t0 + k dt on the wall clock (sleep, then a short spin for the last `spin_us`); a late
     step starts the next one at once. warm_us > 0 (paced only): `rt.prewarm()` is called
     once `warm_us` before each period starts, inside the spun part (so at most spin_us;
-    best a little over the prewarm's own duration, so that it ends just before the period;
-    the command line's default is 100 us). gc_off: Python's cyclic garbage collector is frozen
+    best a little over the prewarm's own duration, so that it ends just before the period).
+    warm_us = "auto" (the command line's default): the lead follows the
+    prewarm's own time (an exponential average of its durations, weight 0.1, plus
+    AUTO_MARGIN_S = 30 us), so that it ends shortly before the period when the host is
+    quiet and starts earlier when the host slows it. gc_off: Python's cyclic garbage collector is frozen
     and paused for the loop and restored after (the usual practice in a Python real-time
     loop: a collection inside a period is a latency spike).
     Returns the recorded arrays (dict of numpy)."""
     import gc
 
-    if warm_us < 0 or not math.isfinite(warm_us):
-        raise ValueError(f"warm_us = {warm_us!r}: must be a finite number >= 0 [us]")
+    if warm_us != "auto" and (isinstance(warm_us, str) or warm_us < 0 or not math.isfinite(warm_us)):
+        raise ValueError(f"warm_us = {warm_us!r}: must be 'auto' or a finite number >= 0 [us]")
     if spin_us < 0 or math.isnan(spin_us):
         raise ValueError(f"spin_us = {spin_us!r}: must be >= 0 [us]")
     if not gc_off:
@@ -536,7 +542,7 @@ def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us
             gc.enable()
 
 
-def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float, warm_us: float):
+def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float, warm_us):
     import mujoco
 
     m, d = mujoco_robot(rt.cfg, rt.built)
@@ -550,7 +556,9 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
     rec["t"] = np.arange(steps) * dt
     rec["late_us"] = np.zeros(steps)
     rt.activate(d.qpos.copy(), d.qvel.copy())
-    warm = min(warm_us, spin_us) * 1e-6
+    auto = warm_us == "auto"  # lead = a running estimate of the prewarm's own time + AUTO_MARGIN
+    est = 100e-6  # [s], updated from each prewarm (exponential average, weight 0.1)
+    warm = min(est + AUTO_MARGIN_S if auto else warm_us * 1e-6, spin_us * 1e-6)
     start = time.perf_counter()
     for k in range(steps):
         if paced:
@@ -561,7 +569,11 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
             if warm > 0 and time.perf_counter() < target - warm:
                 while time.perf_counter() < target - warm:
                     pass
+                w0 = time.perf_counter()
                 rt.prewarm()
+                if auto:
+                    est += 0.1 * (time.perf_counter() - w0 - est)
+                    warm = min(est + AUTO_MARGIN_S, spin_us * 1e-6)
             while time.perf_counter() < target:
                 pass
             rec["late_us"][k] = (time.perf_counter() - target) * 1e6
