@@ -508,19 +508,19 @@ AUTO_MARGIN_S = 30e-6  # warm_us = "auto": the prewarm is meant to end this long
 
 
 def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us: float = 200.0,
-             gc_off: bool = True, warm_us: float = 0.0):
+             gc_off: bool = True, warm_us: float | str = 0.0):
     """Close the loop with MuJoCo's C engine as the robot: each period read q, qd; call the
     controller; apply tau (qfrc_applied); mj_step. Paced: each period starts at
     t0 + k dt on the wall clock (sleep, then a short spin for the last `spin_us`); a late
     step starts the next one at once. warm_us > 0 (paced only): `rt.prewarm()` is called
     once `warm_us` before each period starts, inside the spun part (so at most spin_us;
     best a little over the prewarm's own duration, so that it ends just before the period).
-    warm_us = "auto" (the command line's default): the lead follows the
-    prewarm's own time (an exponential average of its durations, weight 0.1, plus
-    AUTO_MARGIN_S = 30 us), so that it ends shortly before the period when the host is
-    quiet and starts earlier when the host slows it. gc_off: Python's cyclic garbage collector is frozen
-    and paused for the loop and restored after (the usual practice in a Python real-time
-    loop: a collection inside a period is a latency spike).
+    warm_us = "auto" (the command line's default): the lead follows the prewarm's own time
+    (an exponential average of its durations, weight 0.1, plus AUTO_MARGIN_S = 30 us), so
+    that it ends shortly before the period when the host is quiet and starts earlier when
+    the host slows it. gc_off: Python's cyclic garbage collector is frozen and paused for
+    the loop and restored after (the usual practice in a Python real-time loop: a
+    collection inside a period is a latency spike).
     Returns the recorded arrays (dict of numpy)."""
     import gc
 
@@ -542,7 +542,7 @@ def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us
             gc.enable()
 
 
-def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float, warm_us):
+def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float, warm_us: float | str):
     import mujoco
 
     m, d = mujoco_robot(rt.cfg, rt.built)
