@@ -1,8 +1,9 @@
 """Issue 16: how much of a paced step's latency tail is the host's. The paced 1 kHz loop
 of `ncptc realtime` (`realtime.run_loop`'s pacing, MuJoCo's C engine as the robot, the
-`ncptc realtime` defaults: HostSettings(), prewarm `--warm-us` ahead), with one addition: after each `update`, inside
-the same period, a fixed NumPy workload (a chain of small matrix products, ~`--work-us`
-when the host is quiet) is timed too. The workload's code and data never change, so its
+`ncptc realtime` defaults: HostSettings(), prewarm `--warm-us`), with one addition:
+after each `update`, inside the same period (run_loop's after_update), a fixed NumPy
+workload (a chain of `--work` 8x8 matrix products, ~30 us when the host is quiet) is timed
+too. The workload's code and data never change, so its
 time measures how fast the host runs this VM's thread at that moment.
 
 Reported: p50/p99/p99.9 of `update` and of the workload [us]; their rank correlation per
@@ -18,7 +19,6 @@ usage: XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
        [--seconds 30] [--quiet 1.25] [--out FILE.json]
 """
 import argparse
-import gc
 import os
 import platform
 import time
@@ -38,57 +38,33 @@ def _pct(x):
 
 
 def main():
-    import mujoco
-
     ap = argparse.ArgumentParser()
     ap.add_argument("config")
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--quiet", type=float, default=1.25, help="a window is quiet when its median workload time "
                                                                "is within this factor of the quietest windows'")
     ap.add_argument("--work", type=int, default=40, help="8x8 matrix products per workload")
-    ap.add_argument("--warm-us", type=float, default=100.0, help="prewarm lead, as ncptc realtime's (0: off)")
+    ap.add_argument("--warm-us", default="0", help="prewarm lead, as ncptc realtime's (0: off, the default; auto)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
+    warm_us = a.warm_us if a.warm_us == "auto" else float(a.warm_us)
     cfg = config.load(a.config)
     rt = realtime.RealTimeController(cfg).configure()
     A = np.random.default_rng(0).random((8, 8)) / 8
+    steps = int(round(a.seconds / rt.dt))
+    lw = np.zeros(steps)
+    pc = time.perf_counter
 
-    def work():
+    def work(k):  # inside the period, right after update (run_loop's after_update)
+        b = pc()
         x = A
         for _ in range(a.work):
             x = x @ A
-        return x
+        lw[k] = pc() - b
 
-    m, d = realtime.mujoco_robot(cfg, rt.built)
-    dt, pc = rt.dt, time.perf_counter
-    steps = int(round(a.seconds / dt))
-    lw = np.zeros(steps)
-    gc.collect()
-    gc.disable()
-    try:
-        with realtime.host_settings(realtime.HostSettings()) as applied:
-            rt.activate(d.qpos.copy(), d.qvel.copy())
-            start = pc()
-            for k in range(steps):  # run_loop's pacing: sleep, the last 200 us spun
-                target = start + k * dt
-                now = pc()
-                if target - now > 200e-6:
-                    time.sleep(target - now - 200e-6)
-                if a.warm_us > 0 and pc() < target - a.warm_us * 1e-6:
-                    while pc() < target - a.warm_us * 1e-6:
-                        pass
-                    rt.prewarm()
-                while pc() < target:
-                    pass
-                tau = rt.update(k * dt, d.qpos.copy(), d.qvel.copy())
-                b = pc()
-                work()
-                lw[k] = pc() - b
-                d.qfrc_applied[:] = tau
-                mujoco.mj_step(m, d)
-            rt.deactivate()
-    finally:
-        gc.enable()
+    with realtime.host_settings(realtime.HostSettings()) as applied:
+        realtime.run_loop(rt, a.seconds, paced=True, warm_us=warm_us, after_update=work)
+    dt = rt.dt
     lu, lw = rt.latencies_us(), lw * 1e6
     rank = lambda x: np.argsort(np.argsort(x))
     win = int(round(0.1 / dt))
@@ -106,7 +82,7 @@ def main():
            "update_in_other_windows": _pct(lu_w[~quiet]) if (~quiet).any() else None,
            "update_over_200us_fraction": float(np.mean(lu > 200)),
            "over_200us_with_slow_workload_fraction": float(np.mean(lw[lu > 200] > 1.5 * ref)) if (lu > 200).any() else None,
-           "slow_workload_fraction_all_steps": float(np.mean(lw > 1.5 * ref)), "warm_us": a.warm_us,
+           "slow_workload_fraction_all_steps": float(np.mean(lw > 1.5 * ref)), "warm_us": warm_us,
            "host_settings_applied": applied, "device": f"{jax.devices()[0].platform}",
            "host": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
            "xla_flags": os.environ.get("XLA_FLAGS", ""), "host_probe": realtime.host_probe()}

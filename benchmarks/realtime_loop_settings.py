@@ -13,11 +13,10 @@ Variants (name: pacing, prewarm, HostSettings fields):
   sleep            sleep between periods, the last 200 us spun; no prewarm; no settings
                    (what `ncptc realtime` did before these options)
   spin             spin the whole period; no settings
-  dma0             sleep; cpu_dma_latency_us = 0
+  dma0             sleep; cpu_dma_latency_us = 0 (the `ncptc realtime` defaults)
   dma0+warm        sleep; dma 0; `rt.prewarm()` 100 us before each period
   dma0+warm150     the same, prewarm 150 us before each period
-  dma0+warmauto    the same, the prewarm's lead following its own time (warm_us="auto"):
-                   the `ncptc realtime` defaults
+  dma0+warmauto    the same, the prewarm's lead following its own time (warm_us="auto")
   sleep+warm       sleep; prewarm 100 us; no settings
   spin+warm        spin the whole period; prewarm 100 us; no settings
   spin+warmauto    spin the whole period; prewarm lead "auto"; no settings

@@ -140,11 +140,12 @@ def _host_settings(args):
         try:
             args.warm_us = float(args.warm_us)
         except ValueError:
-            raise ConfigError("--warm-us", f"{args.warm_us!r}: must be 'auto' or a number >= 0 [us]") from None
-        if not math.isfinite(args.warm_us) or args.warm_us < 0:
-            raise ConfigError("--warm-us", f"{args.warm_us!r}: must be 'auto' or a finite number >= 0 [us]")
-    if math.isnan(args.spin_us) or args.spin_us < 0:
-        raise ConfigError("--spin-us", f"{args.spin_us!r}: must be a number >= 0 [us]")
+            pass  # refused below, named
+    try:
+        realtime.check_pacing(args.spin_us, args.warm_us)
+    except ValueError as exc:
+        field = str(exc).split(" = ", 1)[0]
+        raise ConfigError("--" + field.replace("_", "-"), str(exc)[len(field) + 3:]) from None
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         raise ConfigError("--seconds", f"{args.seconds!r}: must be a finite number > 0")
     dma = None if args.cpu_dma_latency_us < 0 else args.cpu_dma_latency_us
@@ -286,10 +287,10 @@ def main(argv=None):
     p.add_argument("--unpaced", action="store_true", help="as fast as possible (no wall-clock pacing)")
     p.add_argument("--spin-us", type=float, default=200.0,
                    help="busy-wait this long before each period instead of sleeping (>= the period: never sleep)")
-    p.add_argument("--warm-us", default="auto",
+    p.add_argument("--warm-us", default="0",
                    help="run the step once on a scratch state this long before each period, keeping it in the "
-                        "CPU's caches: 'auto' (default) follows the prewarm's own time so that it ends 30 us "
-                        "before the period; a number [us] is a fixed lead; 0: off; at most --spin-us "
+                        "CPU's caches: a number [us] is a fixed lead, 'auto' follows the prewarm's own time so "
+                        "that it ends 30 us before the period; 0 (default): off; at most --spin-us "
                         "(realtime.RealTimeController.prewarm, realtime.run_loop)")
     p.add_argument("--cpu-dma-latency-us", type=int, default=0,
                    help="PM QoS request held for the loop (/dev/cpu_dma_latency): CPUs skip idle states slower to "

@@ -114,34 +114,43 @@ def test_excitation_ring_matches_full_window():
 
 def test_lambda_min_is_taken_once_per_block_and_exact_there():
     """The monitor runs at the step completing a block (lax.cond on the unbatched counter):
-    constant inside a block, lambda_min(D Theta D) / (tr(D Theta D) / m) of the window at block ends; for
-    freeze='fixed' Theta_bar follows Theta every step until T_e regardless; under vmap the
+    constant inside a block, lambda_min(D Theta D) / (tr(D Theta D) / m) of the window at block ends,
+    and lam_bar the same of Theta_bar (both solved in one batched call, with either solver);
+    for freeze='fixed' Theta_bar follows Theta every step until T_e regardless; under vmap the
     same values come out per environment."""
     m, K, B = 3, 4, 5
     g = _lg(m)._replace(theta_scale=jnp.asarray([1.0, 2.0, 0.5]), T_e=jnp.asarray(12.0))
     rng = np.random.default_rng(4)
     Ws = jnp.asarray(rng.normal(size=(2, 30, 2, m)))
-    step = jax.jit(lambda ex, W, t: learning.excitation_step(g, ex, W, jnp.zeros(2), t, 1.0, B, "fixed"))
-    ex = learning.excitation_init(m, K, jnp.float64)
-    exs = jax.vmap(lambda _: learning.excitation_init(m, K, jnp.float64))(jnp.arange(2))
-    vstep = jax.jit(jax.vmap(step, in_axes=(0, 0, None)))
     D = np.diag([1.0, 2.0, 0.5])
-    prev = float(ex.lam_win)
-    for k in range(30):
-        t = jnp.asarray(float(k))
-        ex = step(ex, Ws[0, k], t)
-        exs = vstep(exs, Ws[:, k], t)
-        Theta = np.asarray(learning.window(ex)[0])
-        if (k + 1) % B == 0:  # the default normalisation: lambda_min over the mean eigenvalue
-            DTD = D @ Theta @ D
-            expect = np.linalg.eigvalsh(DTD)[0] / (np.trace(DTD) / m)
-            assert float(ex.lam_win) == pytest.approx(expect, rel=1e-9, abs=1e-12)
-        else:
-            assert float(ex.lam_win) == prev
+
+    def normalised_min(M):
+        DMD = D @ M @ D
+        return np.linalg.eigvalsh(DMD)[0] / (np.trace(DMD) / m)
+
+    for mon in ("auto", "lapack"):  # auto: the fused Jacobi sweeps at m = 3
+        step = jax.jit(lambda ex, W, t: learning.excitation_step(g, ex, W, jnp.zeros(2), t, 1.0, B, "fixed",
+                                                                 True, mon))
+        ex = learning.excitation_init(m, K, jnp.float64)
+        exs = jax.vmap(lambda _: learning.excitation_init(m, K, jnp.float64))(jnp.arange(2))
+        vstep = jax.jit(jax.vmap(step, in_axes=(0, 0, None)))
         prev = float(ex.lam_win)
-        if k < 12:
-            np.testing.assert_allclose(ex.Theta_bar, Theta, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(exs.lam_win[0], ex.lam_win, rtol=1e-12, atol=1e-15)
+        for k in range(30):
+            t = jnp.asarray(float(k))
+            ex = step(ex, Ws[0, k], t)
+            exs = vstep(exs, Ws[:, k], t)
+            Theta = np.asarray(learning.window(ex)[0])
+            if (k + 1) % B == 0:  # the default normalisation: lambda_min over the mean eigenvalue
+                assert float(ex.lam_win) == pytest.approx(normalised_min(Theta), rel=1e-9, abs=1e-12)
+                assert float(ex.lam_bar) == pytest.approx(normalised_min(np.asarray(ex.Theta_bar)),
+                                                          rel=1e-9, abs=1e-12)
+            else:
+                assert float(ex.lam_win) == prev
+            prev = float(ex.lam_win)
+            if k < 12:
+                np.testing.assert_allclose(ex.Theta_bar, Theta, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(exs.lam_win[0], ex.lam_win, rtol=1e-12, atol=1e-15)
+        assert float(ex.lam_bar) != float(ex.lam_win)  # frozen at T_e: the two members differ
 
 
 def test_paper_case_converges():

@@ -179,12 +179,12 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     cfg_path.write_text('base = "%s"\n[run]\nhorizon = 0.2\n[learning]\nT_e = 0.2\n'
                         % (RT_CONFIG.as_posix()))
     out = tmp_path / "rt"
-    assert main(["realtime", str(cfg_path), "--seconds", "0.2", "--out", str(out)]) == 0
+    assert main(["realtime", str(cfg_path), "--seconds", "0.2", "--out", str(out), "--warm-us", "auto"]) == 0
     lat = json.loads((out / "latency.json").read_text())
     for k in ("steps", "misses", "p50_us", "p99_us", "p999_us", "max_us"):
         assert k in lat
     assert lat["steps"] == 200
-    hs = lat["host_settings"]  # the defaults: a PM QoS request and a prewarm before each period
+    hs = lat["host_settings"]  # the default PM QoS request; the prewarm asked for
     assert hs["cpu_dma_latency_us"] == 0 and set(hs["applied"]) == {"cpu_dma_latency_us"}
     assert lat["warm_us"] == "auto" and 0 < lat["prewarm_calls"] <= 200
     for k in ("response_p50_us", "response_p99_us", "response_p999_us", "response_misses"):

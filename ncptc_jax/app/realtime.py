@@ -186,9 +186,9 @@ class RealTimeController:
         LAPACK's syevd is cheaper per call than the fused Jacobi sweeps (measured on the
         2-core CPU, back to back: the 2-link block-end step 74 -> 43 us,
         benchmarks/realtime_step_parts.py, README, Real-time control)."""
-        cfg = self.cfg
-        if (cfg.get("learning") or {}).get("monitor_eigh", "auto") == "auto" and "learning" in cfg:
-            cfg = {**cfg, "learning": {**cfg["learning"], "monitor_eigh": "lapack"}}
+        cfg, lc = self.cfg, self.cfg.get("learning")
+        if lc is not None and lc.get("monitor_eigh", "auto") == "auto":
+            cfg = {**cfg, "learning": {**lc, "monitor_eigh": "lapack"}}
         self.monitor_eigh = (cfg.get("learning") or {}).get("monitor_eigh")
         b = _build.build(cfg, self.name)
         self.built = b
@@ -450,12 +450,15 @@ def host_settings(hs: HostSettings | None = None):
     hs = (hs or HostSettings()).validate()
     done, undo = {}, []
     if hs.cpu_dma_latency_us is not None:
+        fd = None
         try:  # the request holds while the file stays open
             fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
             os.write(fd, struct.pack("i", int(hs.cpu_dma_latency_us)))
             undo.append(lambda: os.close(fd))
             done["cpu_dma_latency_us"] = "applied"
         except OSError as e:
+            if fd is not None:
+                os.close(fd)
             done["cpu_dma_latency_us"] = f"not applied: {e.strerror or e}"
     if hs.cpu is not None:
         try:
@@ -507,42 +510,51 @@ def mujoco_robot(cfg, built):
 AUTO_MARGIN_S = 30e-6  # warm_us = "auto": the prewarm is meant to end this long before the period
 
 
+def check_pacing(spin_us, warm_us):
+    """Raise ValueError naming the field and its range for a bad spin_us (a number >= 0,
+    inf: never sleep) or warm_us ('auto' or a finite number >= 0) [us]."""
+    if isinstance(spin_us, str) or math.isnan(spin_us) or spin_us < 0:
+        raise ValueError(f"spin_us = {spin_us!r}: must be a number >= 0 [us]")
+    if warm_us != "auto" and (isinstance(warm_us, str) or warm_us < 0 or not math.isfinite(warm_us)):
+        raise ValueError(f"warm_us = {warm_us!r}: must be 'auto' or a finite number >= 0 [us]")
+
+
 def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us: float = 200.0,
-             gc_off: bool = True, warm_us: float | str = 0.0):
+             gc_off: bool = True, warm_us: float | str = 0.0, after_update=None):
     """Close the loop with MuJoCo's C engine as the robot: each period read q, qd; call the
     controller; apply tau (qfrc_applied); mj_step. Paced: each period starts at
     t0 + k dt on the wall clock (sleep, then a short spin for the last `spin_us`); a late
     step starts the next one at once. warm_us > 0 (paced only): `rt.prewarm()` is called
     once `warm_us` before each period starts, inside the spun part (so at most spin_us;
     best a little over the prewarm's own duration, so that it ends just before the period).
-    warm_us = "auto" (the command line's default): the lead follows the prewarm's own time
+    warm_us = "auto": the lead follows the prewarm's own time
     (an exponential average of its durations, weight 0.1, plus AUTO_MARGIN_S = 30 us), so
     that it ends shortly before the period when the host is quiet and starts earlier when
     the host slows it. gc_off: Python's cyclic garbage collector is frozen and paused for
     the loop and restored after (the usual practice in a Python real-time loop: a
-    collection inside a period is a latency spike).
+    collection inside a period is a latency spike). after_update(k): called in each period
+    right after `update`, before the physics step (benchmarks/realtime_host_noise.py times
+    a fixed workload there).
     Returns the recorded arrays (dict of numpy)."""
     import gc
 
-    if warm_us != "auto" and (isinstance(warm_us, str) or warm_us < 0 or not math.isfinite(warm_us)):
-        raise ValueError(f"warm_us = {warm_us!r}: must be 'auto' or a finite number >= 0 [us]")
-    if spin_us < 0 or math.isnan(spin_us):
-        raise ValueError(f"spin_us = {spin_us!r}: must be >= 0 [us]")
+    check_pacing(spin_us, warm_us)
     if not gc_off:
-        return _run_loop(rt, seconds, paced, spin_us, warm_us)
+        return _run_loop(rt, seconds, paced, spin_us, warm_us, after_update)
     was = gc.isenabled()
     gc.collect()
     gc.freeze()
     gc.disable()
     try:
-        return _run_loop(rt, seconds, paced, spin_us, warm_us)
+        return _run_loop(rt, seconds, paced, spin_us, warm_us, after_update)
     finally:
         gc.unfreeze()
         if was:
             gc.enable()
 
 
-def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float, warm_us: float | str):
+def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: float, warm_us: float | str,
+              after_update):
     import mujoco
 
     m, d = mujoco_robot(rt.cfg, rt.built)
@@ -579,6 +591,8 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
             rec["late_us"][k] = (time.perf_counter() - target) * 1e6
         q, qd = d.qpos.copy(), d.qvel.copy()
         tau = rt.update(k * dt, q, qd)
+        if after_update is not None:
+            after_update(k)
         rec["q"][k], rec["qd"][k], rec["tau"][k] = q, qd, tau
         rec["theta_hat"][k] = rt.theta_hat
         rec["lambda_min"][k] = rt.lambda_min
