@@ -61,7 +61,7 @@ VARIANTS = {  # name: (spin the whole period, prewarm, HostSettings fields)
 
 
 def _warm_us(w):
-    """The prewarm lead of a variant [us]: True = 100 (the command line's default)."""
+    """The prewarm lead of a variant [us]: True = 100."""
     return 100.0 if w is True else w if w == "auto" else float(w or 0.0)
 
 
