@@ -179,7 +179,10 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     cfg_path.write_text('base = "%s"\n[run]\nhorizon = 0.2\n[learning]\nT_e = 0.2\n'
                         % (RT_CONFIG.as_posix()))
     out = tmp_path / "rt"
-    assert main(["realtime", str(cfg_path), "--seconds", "0.2", "--out", str(out), "--warm-us", "auto"]) == 0
+    # spinning the whole period leaves each period's idle time to the prewarm (sleeping, a late
+    # wake-up on a loaded machine can leave it none: the full suite once ran no prewarm at all)
+    assert main(["realtime", str(cfg_path), "--seconds", "0.2", "--out", str(out), "--warm-us", "auto",
+                 "--spin-us", "1000"]) == 0
     lat = json.loads((out / "latency.json").read_text())
     for k in ("steps", "misses", "p50_us", "p99_us", "p999_us", "max_us"):
         assert k in lat
