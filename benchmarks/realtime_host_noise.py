@@ -28,7 +28,8 @@ import numpy as np
 
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
-from ncptc_jax.app import config, realtime  # noqa: E402
+from ncptc_jax import realtime  # noqa: E402
+from ncptc_jax.app import config  # noqa: E402
 from ncptc_jax.app.io import atomic_write_json  # noqa: E402
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from ncptc_jax.app import config
 from ncptc_jax.app.io import atomic_write_json
-from ncptc_jax.app.realtime import RealTimeController
+from ncptc_jax.realtime import RealTimeController
 
 
 def _value(v):

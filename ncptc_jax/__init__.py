@@ -4,8 +4,8 @@ with prescribed performance, its baselines, and MJX plants, in JAX.
 The thin public API; everything else is imported by its full module name from the layer
 that holds it (README, Layout): `ncptc_jax.laws` (the equations), `ncptc_jax.models`
 (arms and plants), `ncptc_jax.controllers` (the controllers and their registry),
-`ncptc_jax.sim` (rollouts, metrics), `ncptc_jax.app` (configs, build, compare, figures,
-real time), `ncptc_jax.tune`, `ncptc_jax.bench`.
+`ncptc_jax.sim` (rollouts, metrics), `ncptc_jax.app` (configs, build, compare, figures),
+`ncptc_jax.realtime` (real-time control), `ncptc_jax.tune`, `ncptc_jax.bench`.
 
     cfg = ncptc_jax.load_config("case1_regulation", {"run.horizon": 2.0})  # shipped name or path
     built, traj, wall = ncptc_jax.simulate(cfg, "nclptc")

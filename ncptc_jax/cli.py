@@ -133,7 +133,7 @@ def _host_settings(args):
     (ConfigError naming the flag)."""
     import math
 
-    from ncptc_jax.app import realtime
+    from ncptc_jax import realtime
     from ncptc_jax.app.config import ConfigError
 
     if args.warm_us != "auto":
@@ -171,14 +171,14 @@ def cmd_realtime(args):
     hs = _host_settings(args)  # checked before anything is built
     cfg = _load(args.config)
     if "XLA_FLAGS" not in os.environ:  # read when the CPU client starts (no computation has run yet)
-        from ncptc_jax.app.realtime import single_thread_cpu_flags
+        from ncptc_jax.realtime.host import single_thread_cpu_flags
 
         os.environ["XLA_FLAGS"] = single_thread_cpu_flags()
     import jax
     import numpy as np
 
     jax.config.update("jax_cpu_enable_async_dispatch", False)  # run each step on the calling thread
-    from ncptc_jax.app import realtime
+    from ncptc_jax import realtime
     from ncptc_jax.app.figures import latency_figure
     from ncptc_jax.app.io import atomic_savez, atomic_write_json
 

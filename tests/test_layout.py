@@ -7,7 +7,8 @@ import re
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PKG = ROOT / "ncptc_jax"
 # from the ground up; a module may import its own subpackage and any lower floor
-FLOORS = {"laws": 0, "models": 0, "controllers": 1, "sim": 1, "app": 2, "tune": 3, "bench": 4, "cli": 5}
+FLOORS = {"laws": 0, "models": 0, "controllers": 1, "sim": 1, "app": 2, "tune": 3, "realtime": 3, "bench": 4,
+          "cli": 5}
 
 
 def _layer(mod: str) -> str | None:
@@ -28,23 +29,50 @@ def _imports(path: pathlib.Path):
                 yield a.name, []
 
 
+def _violations(rel: pathlib.PurePath, imports) -> list:
+    """The imports of the module at `rel` (relative to the package) that do not point down:
+    a module may import its own subpackage and any lower floor."""
+    own = rel.parts[0] if len(rel.parts) > 1 else pathlib.PurePath(rel.parts[0]).stem
+    bad = []
+    for mod, names in imports:
+        lay = _layer(mod)
+        if mod == "ncptc_jax":  # `from ncptc_jax import app` and the like
+            targets = [n for n in names if n in FLOORS]
+        else:
+            targets = [lay] if lay else []
+        for t in targets:
+            if t != own and not FLOORS[t] < FLOORS[own]:
+                bad.append(f"{rel}: imports {mod} (floor {t}={FLOORS[t]} from {own}={FLOORS[own]})")
+    return bad
+
+
 def test_every_import_points_down():
     bad = []
     for path in PKG.rglob("*.py"):
         rel = path.relative_to(PKG)
         if rel.name == "__init__.py" and len(rel.parts) == 1:
             continue  # the public API re-exports from every floor
-        own = rel.parts[0] if len(rel.parts) > 1 else rel.stem
-        for mod, names in _imports(path):
-            lay = _layer(mod)
-            if mod == "ncptc_jax":  # `from ncptc_jax import app` and the like
-                targets = [n for n in names if n in FLOORS]
-            else:
-                targets = [lay] if lay else []
-            for t in targets:
-                if t != own and not FLOORS[t] < FLOORS[own]:
-                    bad.append(f"{rel}: imports {mod} (floor {t}={FLOORS[t]} from {own}={FLOORS[own]})")
+        bad += _violations(rel, _imports(path))
     assert not bad, "\n".join(bad)
+
+
+def test_every_subpackage_has_a_floor():
+    subpackages = {p.parent.name for p in PKG.glob("*/__init__.py")}
+    assert subpackages <= set(FLOORS), sorted(subpackages - set(FLOORS))
+
+
+def test_the_floor_rule_allows_the_own_subpackage_and_lower_floors_only():
+    """The rule itself: a module of a subpackage may import its own subpackage (by either
+    import form) and lower floors; not a floor at its level or above."""
+    rt = pathlib.PurePath("realtime/loop.py")
+    ok = [("ncptc_jax.realtime.controller", ["RealTimeController"]), ("ncptc_jax", ["realtime"]),
+          ("ncptc_jax.realtime", ["packing"]), ("ncptc_jax.app.api", ["run_metrics"]),
+          ("ncptc_jax.sim", ["rollout"]), ("ncptc_jax.laws.learning", []), ("numpy", [])]
+    assert _violations(rt, ok) == []
+    for mod, names in (("ncptc_jax.tune.loop", []), ("ncptc_jax.bench", ["bench"]), ("ncptc_jax", ["cli"])):
+        assert len(_violations(rt, [(mod, names)])) == 1, mod
+    assert _violations(pathlib.PurePath("cli.py"), [("ncptc_jax", ["realtime"]), ("ncptc_jax.cli", [])]) == []
+    assert len(_violations(pathlib.PurePath("app/api.py"), [("ncptc_jax.realtime", [])])) == 1
 
 
 def test_no_one_letter_module_aliases():

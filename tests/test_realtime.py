@@ -1,11 +1,16 @@
-"""The real-time wrapper: equal to the rollout when unpaced, and a guarded torque path."""
+"""The real-time wrapper: equal to the rollout when unpaced, a guarded torque path, the
+small-buffer state layout and the loop thread's host settings."""
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
+from ncptc_jax import realtime
 from ncptc_jax.app import api
-from ncptc_jax.app import realtime
+from ncptc_jax.realtime import packing
 
 from helpers import short_config
 
@@ -64,48 +69,180 @@ def test_prewarm_leaves_the_controller_unchanged(case1_rt):
     rt.deactivate()
 
 
-def test_host_settings_apply_and_restore():
-    """HostSettings for the loop's thread: applied (or reported as not applied, with the
-    reason) inside the block, the thread's affinity and scheduler restored after; bad
-    values are refused naming the field and the range."""
-    import os
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
 
-    cpus0, pol0 = os.sched_getaffinity(0), os.sched_getscheduler(0)
-    cpu = min(cpus0)
-    hs = realtime.HostSettings(cpu_dma_latency_us=0, cpu=cpu, priority=10)  # mlock: below, in a small process
-    with realtime.host_settings(hs) as applied:
-        assert set(applied) == {"cpu_dma_latency_us", "cpu", "priority"}
-        for v in applied.values():
-            assert v == "applied" or v.startswith("not applied: ")
-        assert applied["cpu"] == "applied" and os.sched_getaffinity(0) == {cpu}
-        if applied["priority"] == "applied":
-            assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 10
-    assert os.sched_getaffinity(0) == cpus0 and os.sched_getscheduler(0) == pol0
-    with realtime.host_settings(realtime.HostSettings(cpu_dma_latency_us=None)) as applied:
-        assert applied == {}
-    # mlockall locks every mapped page: in a fresh process (not the test process's gigabytes)
-    import subprocess
-    import sys
+# Run in a fresh process (mlockall locks every mapped page: not the test process's
+# gigabytes): probe each setting independently of host_settings (try it, undo it), then
+# record the state before, inside and after `host_settings` with all four settings. argv[1]:
+# "as_is" (this process's privileges) or "unprivileged" (root only: uid 65534, no locked
+# memory allowed; affinity of one's own thread stays allowed), so that both outcomes run.
+_HOST_SCRIPT = r"""
+import ctypes, json, os, struct, sys
+from ncptc_jax import realtime
 
-    code = ("from ncptc_jax.app import realtime\n"
-            "def locked():\n"
-            "    return [l for l in open('/proc/self/status') if l.startswith('VmLck')][0].split()[1]\n"
-            "with realtime.host_settings(realtime.HostSettings(cpu_dma_latency_us=None, mlock=True)) as a:\n"
-            "    inside = locked()\n"
-            "print(a['mlock'], inside, locked())\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+DEV = "/dev/cpu_dma_latency"
+libc = ctypes.CDLL(None, use_errno=True)
+if sys.argv[1] == "unprivileged":
+    import resource
+    resource.setrlimit(resource.RLIMIT_MEMLOCK, (0, 0))
+    os.setgroups([])
+    os.setresgid(65534, 65534, 65534)
+    os.setresuid(65534, 65534, 65534)
+    libc.prctl(4, 1, 0, 0, 0)  # PR_SET_DUMPABLE: /proc/self/fd stays ours to read
+
+def probe_dma():
+    try:
+        fd = os.open(DEV, os.O_WRONLY)
+    except OSError as e:
+        return str(e)
+    os.close(fd)
+
+def probe_cpu(cpu):
+    was = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as e:
+        return str(e)
+    os.sched_setaffinity(0, was)
+
+def probe_fifo():
+    pol, par = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except OSError as e:
+        return str(e)
+    os.sched_setscheduler(0, pol, par)
+
+def probe_mlock():
+    if libc.mlockall(3) != 0:
+        return os.strerror(ctypes.get_errno())
+    libc.munlockall()
+
+def dma_value():
+    try:
+        fd = os.open(DEV, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        return struct.unpack("i", os.read(fd, 4))[0]
+    finally:
+        os.close(fd)
+
+def state():
+    fds = 0
+    for f in os.listdir("/proc/self/fd"):
+        try:
+            fds += os.readlink("/proc/self/fd/" + f) == DEV
+        except OSError:
+            pass
+    vmlck = [l for l in open("/proc/self/status") if l.startswith("VmLck")][0].split()[1]
+    return {"dma_fds": fds, "dma_value": dma_value(), "affinity": sorted(os.sched_getaffinity(0)),
+            "policy": os.sched_getscheduler(0), "priority": os.sched_getparam(0).sched_priority,
+            "vmlck_kb": int(vmlck)}
+
+cpu = max(os.sched_getaffinity(0))
+probes = {"cpu_dma_latency_us": probe_dma(), "cpu": probe_cpu(cpu), "priority": probe_fifo(), "mlock": probe_mlock()}
+before = state()
+hs = realtime.HostSettings(cpu_dma_latency_us=0, cpu=cpu, priority=10, mlock=True)
+with realtime.host_settings(hs) as applied:
+    inside = state()
+after = state()
+print(json.dumps({"mode": sys.argv[1], "euid": os.geteuid(), "cpu": cpu, "probes": probes, "applied": applied,
+                  "before": before, "inside": inside, "after": after}))
+"""
+
+
+@pytest.fixture(scope="module", params=["as_is"] + (["unprivileged"] if os.geteuid() == 0 else []))
+def host_run(request):
+    out = subprocess.run([sys.executable, "-c", _HOST_SCRIPT, request.param], capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0, out.stderr
-    line = out.stdout.strip().splitlines()[-1]
-    if line.startswith("applied"):
-        _, inside, after = line.split()
-        assert int(inside) > 0 and int(after) == 0  # locked inside, unlocked after
+    run = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(run["applied"]) == {"cpu_dma_latency_us", "cpu", "priority", "mlock"}
+    if run["mode"] == "unprivileged":  # the variant is what it says: the refusal paths run
+        assert run["euid"] != 0 and run["probes"]["mlock"] is not None
+    return run
+
+
+def _applies(run, key) -> bool:
+    """Whether `key` must have been applied, from the subprocess's own probe; asserts that
+    host_settings reported exactly that outcome ("applied", or "not applied: <reason>")."""
+    expected = run["probes"][key] is None
+    got = run["applied"][key]
+    if expected:
+        assert got == "applied", (key, run["probes"], got)
     else:
-        assert line.startswith("not applied: ")
+        assert got.startswith("not applied: ") and got[len("not applied: "):].strip(), (key, run["probes"], got)
+    return expected
+
+
+def test_pm_qos_request_is_held_inside_the_block_and_released_after(host_run):
+    b, i, a = host_run["before"], host_run["inside"], host_run["after"]
+    assert b["dma_fds"] == 0
+    if _applies(host_run, "cpu_dma_latency_us"):
+        assert i["dma_fds"] == 1  # the request holds while the device stays open
+        assert i["dma_value"] == 0  # the effective limit: the least request, ours (0)
+    else:
+        assert i["dma_fds"] == 0
+    assert a["dma_fds"] == 0  # released
+
+
+def test_cpu_pinning_applies_inside_the_block_and_is_restored_after(host_run):
+    b, i, a = host_run["before"], host_run["inside"], host_run["after"]
+    if _applies(host_run, "cpu"):
+        assert i["affinity"] == [host_run["cpu"]]
+    else:
+        assert i["affinity"] == b["affinity"]
+    assert a["affinity"] == b["affinity"]
+
+
+def test_sched_fifo_applies_inside_the_block_and_is_restored_after(host_run):
+    b, i, a = host_run["before"], host_run["inside"], host_run["after"]
+    assert b["policy"] != os.SCHED_FIFO
+    if _applies(host_run, "priority"):
+        assert (i["policy"], i["priority"]) == (os.SCHED_FIFO, 10)
+    else:
+        assert (i["policy"], i["priority"]) == (b["policy"], b["priority"])
+    assert (a["policy"], a["priority"]) == (b["policy"], b["priority"])
+
+
+def test_mlockall_locks_inside_the_block_and_unlocks_after(host_run):
+    b, i, a = host_run["before"], host_run["inside"], host_run["after"]
+    assert b["vmlck_kb"] == 0
+    if _applies(host_run, "mlock"):
+        assert i["vmlck_kb"] > 0
+    else:
+        assert i["vmlck_kb"] == 0
+    assert a["vmlck_kb"] == 0
+
+
+def _dma_fds():
+    n = 0
+    for f in os.listdir("/proc/self/fd"):
+        try:
+            n += os.readlink(f"/proc/self/fd/{f}") == CPU_DMA_LATENCY
+        except OSError:
+            pass
+    return n
+
+
+def test_host_settings_asked_for_nothing_change_nothing():
+    state = lambda: (os.sched_getaffinity(0), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, _dma_fds())
+    s0 = state()
+    with realtime.host_settings(realtime.HostSettings(cpu_dma_latency_us=None)) as applied:
+        assert applied == {} and state() == s0
+    assert state() == s0
+
+
+def test_host_settings_refuse_bad_values_naming_the_field():
     for kw, field in ((dict(cpu=os.cpu_count()), "cpu"), (dict(priority=0), "priority"),
                       (dict(priority=100), "priority"), (dict(cpu_dma_latency_us=-1), "cpu_dma_latency_us"),
-                      (dict(mlock="yes"), "mlock"), (dict(cpu=1.5), "cpu")):
+                      (dict(mlock="yes"), "mlock"), (dict(cpu=1.5), "cpu"), (dict(cpu=True), "cpu")):
         with pytest.raises(ValueError, match=rf"^{field} = .*must be"):
             realtime.HostSettings(**kw).validate()
+        with pytest.raises(ValueError, match=rf"^{field} = .*must be"):
+            with realtime.host_settings(realtime.HostSettings(**kw)):
+                pass
 
 
 def test_run_loop_refuses_a_bad_prewarm_lead(case1_rt):
@@ -179,6 +316,12 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     cfg_path.write_text('base = "%s"\n[run]\nhorizon = 0.2\n[learning]\nT_e = 0.2\n'
                         % (RT_CONFIG.as_posix()))
     out = tmp_path / "rt"
+    try:  # whether the default PM QoS request can be applied here, probed independently
+        os.close(os.open(CPU_DMA_LATENCY, os.O_WRONLY))
+        dma_writable = True
+    except OSError:
+        dma_writable = False
+    dma_fds0 = _dma_fds()
     # spinning the whole period leaves each period's idle time to the prewarm (sleeping, a late
     # wake-up on a loaded machine can leave it none: the full suite once ran no prewarm at all)
     assert main(["realtime", str(cfg_path), "--seconds", "0.2", "--out", str(out), "--warm-us", "auto",
@@ -189,6 +332,11 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     assert lat["steps"] == 200
     hs = lat["host_settings"]  # the default PM QoS request; the prewarm asked for
     assert hs["cpu_dma_latency_us"] == 0 and set(hs["applied"]) == {"cpu_dma_latency_us"}
+    if dma_writable:
+        assert hs["applied"]["cpu_dma_latency_us"] == "applied"
+    else:
+        assert hs["applied"]["cpu_dma_latency_us"].startswith("not applied: ")
+    assert _dma_fds() == dma_fds0  # the request was released
     assert lat["warm_us"] == "auto" and 0 < lat["prewarm_calls"] <= 200
     for k in ("response_p50_us", "response_p99_us", "response_p999_us", "response_misses"):
         assert k in lat
@@ -219,6 +367,28 @@ def test_driver_examples_in_the_docs_run(monkeypatch):
         exec(compile(code, "docs/realtime.md", "exec"), {})
 
 
+def test_split_ring_operations_equal_the_stacked_ones_bit_for_bit():
+    """learning.ring_write / ring_sum_but dispatch on the ring's container: SplitRing's
+    implementations (realtime.packing) give the stacked array's numbers, for every slot."""
+    import jax.numpy as jnp
+
+    from ncptc_jax.laws import learning
+
+    rng = np.random.default_rng(0)
+    for shape in ((5, 3, 3), (7, 4)):
+        stacked = jnp.asarray(rng.standard_normal(shape), jnp.float32)
+        split = packing.SplitRing.from_stacked(stacked)
+        assert isinstance(split, packing.SplitRing) and len(split) == shape[0]
+        new = jnp.asarray(rng.standard_normal(shape[1:]), jnp.float32)
+        for idx in range(shape[0]):
+            i = jnp.int32(idx)
+            np.testing.assert_array_equal(learning.ring_sum_but(split, i), learning.ring_sum_but(stacked, i))
+            for wrap in (True, False):
+                w = learning.ring_write(split, i, jnp.asarray(wrap), new)
+                assert isinstance(w, packing.SplitRing)
+                np.testing.assert_array_equal(w.stacked(), learning.ring_write(stacked, i, jnp.asarray(wrap), new))
+
+
 def test_split_ring_and_packed_state_give_the_stacked_layouts_numbers_bit_for_bit():
     """The real-time wrapper holds the excitation ring as separate blocks and packs the
     state into vectors of at most 128 values (so XLA:CPU runs the step sequentially): over
@@ -234,11 +404,14 @@ def test_split_ring_and_packed_state_give_the_stacked_layouts_numbers_bit_for_bi
     ctrl, g, ref = b.scenario.controller, b.params.gains, b.params.ref
     dt = b.scenario.dt
     st = ctrl.init(g, jnp.float32(0.0), b.params.q0, b.params.qd0, ref)
-    st_split = realtime._split_rings(st)
-    assert isinstance(st_split.exc.blocks_T, tuple) and len(st_split.exc.blocks_T) == st.exc.blocks_T.shape[0]
-    packer = realtime.StatePacker(st_split, jnp.float32)
+    st_split = packing._split_rings(st)
+    assert isinstance(st_split.exc.blocks_T, packing.SplitRing)
+    assert len(st_split.exc.blocks_T) == st.exc.blocks_T.shape[0]
+    layout = packing.small_layout(st, jnp.float32)  # what the wrapper holds: the split ring
+    assert jax.tree_util.tree_structure(layout(st)) == jax.tree_util.tree_structure(st_split)
+    packer = packing.StatePacker(st_split, jnp.float32)
     chunks = packer.pack(st_split)
-    assert packer.small and len(chunks) > 1 and max(c.nbytes for c in chunks) <= realtime.SMALL_BUFFER_BYTES
+    assert packer.small and len(chunks) > 1 and max(c.nbytes for c in chunks) <= packing.SMALL_BUFFER_BYTES
     for x, y in zip(jax.tree_util.tree_leaves(packer.unpack(chunks)), jax.tree_util.tree_leaves(st_split)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -255,8 +428,10 @@ def test_split_ring_and_packed_state_give_the_stacked_layouts_numbers_bit_for_bi
 
     s_a, tau_a = run(st)
     s_b, tau_b = run(st_split)
+    assert isinstance(s_b.exc.blocks_T, packing.SplitRing)  # the layout survives the step
     np.testing.assert_array_equal(np.asarray(tau_a), np.asarray(tau_b))
-    s_b = s_b._replace(exc=s_b.exc._replace(blocks_T=jnp.stack(s_b.exc.blocks_T), blocks_N=jnp.stack(s_b.exc.blocks_N)))
+    s_b = packing._stack_rings(s_b)
+    assert jax.tree_util.tree_structure(s_b) == jax.tree_util.tree_structure(s_a)
     for x, y in zip(jax.tree_util.tree_leaves(s_a), jax.tree_util.tree_leaves(s_b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert float(jnp.max(jnp.abs(s_a.exc.Theta_bar))) > 0  # the window did fill

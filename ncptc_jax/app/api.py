@@ -42,19 +42,37 @@ def compare(cfg, controllers=None) -> dict:
     return {name: met for name, _, _, met in compare_runs(cfg, controllers)}
 
 
-def run_metrics(cfg, b, traj):
+def initial_error_bounds(b):
+    """(d_lo, d_hi), (n,) numpy each: the prescribed performance bounds' constants at the
+    built run's initial error e0 = q0 - q_d(0) (ppf.bounds_from_initial_error), as the
+    rollout takes them."""
     p = b.params
     e0 = np.asarray(p.q0) - np.asarray(references.derivatives(p.ref, np.asarray(0.0, p.q0.dtype))[0])
     d_lo, d_hi = (np.asarray(x) for x in _ppf.bounds_from_initial_error(p.ppf, e0))
+    return d_lo, d_hi
+
+
+def trajectory_metrics(b, traj, horizon, payload_time=float("inf")):
+    """metrics.compute of one trajectory (numpy) of the built run: over `horizon` [s] (the
+    steps the streaming metrics cover, times dt), against the bounds at the initial error
+    (initial_error_bounds); payload_time: the time from which b.theta_after is in force
+    (inf: the parameters never change)."""
+    p, scn = b.params, b.scenario
+    d_lo, d_hi = initial_error_bounds(b)
+    return _metrics.compute(traj, b.theta, horizon, b.Tf_bound, d_lo, d_hi, np.asarray(p.ppf.chi_inf),
+                            learns=scn.controller.learns, param_names=b.param_names,
+                            theta_after=b.theta_after, payload_time=payload_time, dt=scn.dt)
+
+
+def run_metrics(cfg, b, traj):
+    """metrics.json content of a rollout of the built run (trajectory as numpy)."""
     scn = b.scenario
     # the payload change happens only if a control step t_k = k dt (k < steps, in the run's
     # dtype, as rollout._step compares) reaches payload_time
     dt_ = np.dtype(b.dtype)
     last = np.asarray(scn.steps - 1, dt_) * np.asarray(scn.dt, dt_)
     pt = b.payload_time if b.theta_after is not None and last >= np.asarray(b.payload_time, dt_) else float("inf")
-    met = _metrics.compute(traj, b.theta, scn.steps * scn.dt, b.Tf_bound, d_lo, d_hi, np.asarray(p.ppf.chi_inf),
-                           learns=scn.controller.learns, param_names=b.param_names,
-                           theta_after=b.theta_after, payload_time=pt, dt=scn.dt)
+    met = trajectory_metrics(b, traj, scn.steps * scn.dt, pt)
     met["nominal_model_source"] = _build.nominal_model_source(cfg)[0]
     return met
 

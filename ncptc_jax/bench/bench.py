@@ -202,7 +202,7 @@ def nlink_part(quick):
     p99); the compile time of a rollout. `main` makes CPU dispatch synchronous for it."""
     import mujoco
 
-    from ncptc_jax.app import realtime
+    from ncptc_jax import realtime
     from ncptc_jax.models.arm import MODELS, load_arm
 
     reps = 300 if quick else 2000

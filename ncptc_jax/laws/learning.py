@@ -74,11 +74,8 @@ class ExcitationState(NamedTuple):
     (inf if never);  U (m, m), s (m,): eigendecomposition of Gamma^1/2 Theta_bar Gamma^1/2
     kept for the learning step when refresh = 'block' (zeros otherwise).
 
-    The ring may also be held as K separate blocks, blocks_T a tuple of K (m, m) and
-    blocks_N of K (m,) arrays (`split_ring`): the real-time wrapper does so for small m, so
-    that no buffer of its compiled step exceeds 512 bytes and XLA:CPU runs the step
-    sequentially on the calling thread (README, Real-time control). excitation_step
-    computes the same numbers, bit for bit, in either layout (tested).
+    excitation_step touches the ring only through ring_write and ring_sum_but, which
+    dispatch on the container type of blocks_T / blocks_N (default: the stacked arrays).
     """
 
     blocks_T: jax.Array
@@ -165,31 +162,18 @@ def excitation_init(m, K, dtype):
         lam_win=jnp.asarray(0.0, dtype), ie_time=jnp.asarray(jnp.inf, dtype), U=jnp.eye(m, dtype=dtype), s=zm)
 
 
-def split_ring(ex: ExcitationState) -> ExcitationState:
-    """The same state with its ring as K separate blocks (tuples; see ExcitationState)."""
-    if isinstance(ex.blocks_T, tuple):
-        return ex
-    K = ex.blocks_T.shape[0]
-    return ex._replace(blocks_T=tuple(ex.blocks_T[k] for k in range(K)),
-                       blocks_N=tuple(ex.blocks_N[k] for k in range(K)))
-
-
-def _ring_write(blocks, idx, wrap, new):
-    """blocks with slot idx set to `new` where wrap (else unchanged); either layout."""
-    if isinstance(blocks, tuple):
-        return tuple(jnp.where(wrap & (idx == k), new, b) for k, b in enumerate(blocks))
+@functools.singledispatch
+def ring_write(blocks, idx, wrap, new):
+    """The ring `blocks` (K, ...) with slot idx set to `new` (...) where wrap, else unchanged.
+    Dispatches on type(blocks): another ring container registers its own implementation,
+    which must give the same numbers bit for bit."""
     return blocks.at[idx].set(jnp.where(wrap, new, blocks[idx]))
 
 
-def _ring_sum_but(blocks, idx):
-    """Sum of all blocks minus slot idx; either layout, the same arithmetic (the sum in
-    slot order, then the subtraction)."""
-    if isinstance(blocks, tuple):
-        total, pick = blocks[0], blocks[0]
-        for k in range(1, len(blocks)):
-            total = total + blocks[k]
-            pick = jnp.where(idx == k, blocks[k], pick)
-        return total - pick
+@functools.singledispatch
+def ring_sum_but(blocks, idx):
+    """The sum of the ring's K blocks (K, ...) minus slot idx, shape (...). Dispatches on
+    type(blocks), as ring_write."""
     return jnp.sum(blocks, axis=0) - blocks[idx]
 
 
@@ -273,7 +257,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     eigendecomposition (U, s) of Gamma^1/2 Theta_bar Gamma^1/2 is computed there once, so
     the implicit learning step costs O(m^2) per step (composite_update with `cache`).
     """
-    K = len(ex.blocks_T) if isinstance(ex.blocks_T, tuple) else ex.blocks_T.shape[0]
+    K = len(ex.blocks_T)  # the ring's slots, whatever its container
     dT = dt * (Wf.T @ Wf)
     dN = dt * (Wf.T @ tauf)
     cur_T, cur_N = ex.cur_T + dT, ex.cur_N + dN
@@ -284,8 +268,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     # run concurrently with the learning step's LAPACK call, which depends on the cond's
     # outputs (two concurrent LAPACK eigensolves deadlocked jaxlib 0.10.2's CPU runtime,
     # linalg.eigvalsh_min). The real-time wrapper asks for 'lapack' (one environment, its
-    # step run in order on one thread): measured on the 2-core CPU, the 2-link block-end
-    # step 74 -> 43 us back to back (README, Real-time control).
+    # step run in order on one thread, where one LAPACK call is cheaper than the sweeps).
     if eigh not in ("auto", "jacobi", "lapack"):
         raise ValueError(f"eigh (the monitor's solver) must be 'auto', 'jacobi' or 'lapack', got {eigh!r}")
     mon = ("jacobi" if Wf.shape[-1] <= 16 else "lapack") if eigh == "auto" else eigh
@@ -297,14 +280,14 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
 
     # the ring write is a per-step O(m^2) in-place update (selected by wrap), kept out of
     # the cond so that no branch passes the whole ring through
-    bT = _ring_write(ex.blocks_T, ex.idx, wrap, cur_T)
-    bN = _ring_write(ex.blocks_N, ex.idx, wrap, cur_N)
+    bT = ring_write(ex.blocks_T, ex.idx, wrap, cur_T)
+    bN = ring_write(ex.blocks_N, ex.idx, wrap, cur_N)
     idx = jnp.where(wrap, (ex.idx + 1) % K, ex.idx)
 
     def at_block_end():
         full_T, full_N = ex.sum_T + cur_T, ex.sum_N + cur_N  # the K completed blocks: the whole window
-        sum_T = _ring_sum_but(bT, idx)  # the K - 1 most recent, summed exactly
-        sum_N = _ring_sum_but(bN, idx)
+        sum_T = ring_sum_but(bT, idx)  # the K - 1 most recent, summed exactly
+        sum_N = ring_sum_but(bN, idx)
         # the window at a block end: the paper's per-step window has just dropped the
         # oldest block (K - 1 blocks); the block refresh takes the K completed ones
         if refresh == "step":
