@@ -238,9 +238,9 @@ def cmd_bench(args):
 def use_compile_cache(path):
     """Keep XLA's compiled executables in the folder `path` (JAX's persistent compilation
     cache), so a later run of the same config, in this process or another, loads them
-    instead of compiling again (measured in the README, Using it: a 20-step VP-6242 rollout
-    17.9 s compiled, 1.1 s loaded). Takes effect also after earlier compilations in
-    this process. None: leave JAX's setting as it is (JAX_COMPILATION_CACHE_DIR)."""
+    instead of compiling again (loading is much faster than compiling). Takes effect also
+    after earlier compilations in this process. None: leave JAX's setting as it is
+    (JAX_COMPILATION_CACHE_DIR)."""
     if not path:
         return
     import jax

@@ -166,13 +166,12 @@ def test_gclftc_and_composite_learning_updates_match_equations():
             np.testing.assert_allclose(info.theta_hat, np.clip(direct, g.learn.lower, g.learn.upper), rtol=1e-5, atol=1e-8)
 
 
-@pytest.mark.parametrize("rates", ["fixed_time", "linear"])
-def test_gclftc_law_matches_equations(rates):
+def test_gclftc_law_matches_equations():
     """GCLFTC's step written out from the config: the fixed-time reaching law
-    k0 s + k1 sig^alpha_delta(s) + k2 sig^beta(s) (or the linear-rate one) times Lambda, and
-    the proximal data step at rate c_eps (k1 V^((alpha-1)/2) + k2 V^((beta-1)/2)) (or
-    c_eps (k1 + k2 V)) on an informative frozen pair, solved directly."""
-    cfg = short_config(**{"run.dtype": "float64", "gclftc.rates": rates, "gclftc.eps_gain": 50.0})
+    k0 s + k1 sig^alpha_delta(s) + k2 sig^beta(s) times Lambda, and the proximal data step
+    at rate c_eps (k1 V^((alpha-1)/2) + k2 V^((beta-1)/2)) on an informative frozen pair,
+    solved directly."""
+    cfg = short_config(**{"run.dtype": "float64", "gclftc.eps_gain": 50.0})
     b, ctrl, g, st, p = _state("gclftc", cfg)
     sec = cfg["gclftc"]
     rng = np.random.default_rng(1)
@@ -197,7 +196,7 @@ def test_gclftc_law_matches_equations(rates):
     eps = Theta @ (np.asarray(b.theta) - th0)
     V = 0.5 * np.sum(eps**2 / G)
     k1, k2, al, be = sec["k1"], sec["k2"], sec["alpha"], sec["beta"]
-    rate = k1 * V ** ((al - 1) / 2) + k2 * V ** ((be - 1) / 2) if rates == "fixed_time" else k1 + k2 * V
+    rate = k1 * V ** ((al - 1) / 2) + k2 * V ** ((be - 1) / 2)
     c = ctrl.dt * 50.0 * rate
     # proximal step of theta' = Gamma [c Theta^T Gamma eps - Y^T s]: (I + c G Theta G Theta) theta = b + c G Theta G N
     bvec = th0 - ctrl.dt * G * (Y.T @ s)
@@ -208,9 +207,6 @@ def test_gclftc_law_matches_equations(rates):
     np.testing.assert_allclose(info.theta_hat, theta, rtol=1e-6, atol=1e-9)
     k0 = np.asarray(g.k0)  # the damping floor min(k0, k0_dt_max / dt) (controllers.base.damping_floor)
     np.testing.assert_allclose(k0, np.minimum(sec["k0"], sec["k0_dt_max"] / ctrl.dt))
-    if rates == "fixed_time":
-        fb = k0 * s + k1 * np.asarray(baselines.sig_smooth(jnp.asarray(s), al, sec["delta"])) + k2 * np.abs(s) ** be * np.sign(s)
-    else:
-        fb = (np.minimum(k1 + k2 * 0.5 * s**2, sec["kappa_cap"] / ctrl.dt) + k0) * s
+    fb = k0 * s + k1 * np.asarray(baselines.sig_smooth(jnp.asarray(s), al, sec["delta"])) + k2 * np.abs(s) ** be * np.sign(s)
     Lam = np.asarray(cfg["controller"]["Lambda"])
     np.testing.assert_allclose(tau, Y @ theta - Lam * fb, rtol=1e-6, atol=1e-9)

@@ -17,6 +17,10 @@ BAD = [
     ({"initial.e0": [0.1, -0.02, 0.0]}, "initial.e0", "expected 2 values"),
     ({"run.horizon": "long"}, "run.horizon", "expected a number"),
     ({"run.bogus": 1}, "run.bogus", "unknown key"),
+    # removed options are unknown keys like any other (no deprecation shim)
+    ({"gclftc.rates": "fixed_time"}, "gclftc.rates", "unknown key"),
+    ({"gclftc.kappa_cap": 0.5}, "gclftc.kappa_cap", "unknown key"),
+    ({"learning.ie_normalisation": "trace"}, "learning.ie_normalisation", "unknown key"),
     ({"learning.T_e": 50.0}, "learning.T_e", "<= run.horizon"),
     ({"controller.tau_max": -1.0}, "controller.tau_max[0]", "out of range"),
     ({"nclptc.omega": [0.1, 0.1]}, "nclptc.omega[0]", ">= 1/(k(iota-1))"),

@@ -272,18 +272,17 @@ def test_rollout_clock_is_the_step_counter():
     np.testing.assert_allclose(t, np.arange(7) * 1.0, atol=2e-6)
 
 
-def test_ie_normalisations():
-    """'trace': lambda_min(D Theta D) over its mean eigenvalue, in [0, 1] and invariant to
-    the scale of Theta (window length, torque units); 'scale': lambda_min(D Theta D)."""
+def test_ie_normalisation():
+    """lambda_min(D Theta D) over its mean eigenvalue, in [0, 1] and invariant to the scale
+    of Theta (window length, torque units); 0 for a zero window."""
     rng = np.random.default_rng(8)
     A = rng.normal(size=(5, 5))
     Theta = jnp.asarray(A @ A.T)
     d = jnp.asarray(rng.uniform(0.1, 3.0, 5))
     DTD = np.diag(d) @ np.asarray(Theta) @ np.diag(d)
     ev = np.linalg.eigvalsh(DTD)
-    tr = learning.lambda_min_normalised(Theta, d, "lapack", "trace")
+    tr = learning.lambda_min_normalised(Theta, d, "lapack")
     assert float(tr) == pytest.approx(ev[0] / ev.mean(), rel=1e-9) and 0 <= float(tr) <= 1
-    assert float(learning.lambda_min_normalised(1e4 * Theta, d, "lapack", "trace")) == pytest.approx(float(tr), rel=1e-9)
-    assert float(learning.lambda_min_normalised(Theta, d, "lapack", "scale")) == pytest.approx(ev[0], rel=1e-9)
-    assert float(learning.lambda_min_normalised(jnp.eye(5), jnp.ones(5), "lapack", "trace")) == pytest.approx(1.0)
-    assert float(learning.lambda_min_normalised(jnp.zeros((5, 5)), d, "lapack", "trace")) == 0.0
+    assert float(learning.lambda_min_normalised(1e4 * Theta, d, "lapack")) == pytest.approx(float(tr), rel=1e-9)
+    assert float(learning.lambda_min_normalised(jnp.eye(5), jnp.ones(5), "lapack")) == pytest.approx(1.0)
+    assert float(learning.lambda_min_normalised(jnp.zeros((5, 5)), d, "lapack")) == 0.0

@@ -118,10 +118,6 @@ COMMON: dict[str, dict[str, tuple]] = {
         # (realtime.RealTimeController: one environment, one library call at a time)
         "monitor_eigh": ("str", "auto", ("auto", "jacobi", "lapack")),
         "refresh": ("str", "step", ("step", "block")),
-        # the IE test's excitation level (learning.lambda_min_normalised, docs/method.md §12.13):
-        # "trace" lambda_min(D Theta D) / mean eigenvalue, in [0, 1], the same meaning on any
-        # arm; "scale" lambda_min(D Theta D) (the earlier definition, arm-dependent units)
-        "ie_normalisation": ("str", "trace", learning.IE_NORMS),
         # n constant-torque parameters appended to the learning controllers' regressor
         # (controllers.base.WithBias, docs/method.md §12.23): the constant part of a
         # disturbance is learnt as a torque instead of biasing the arm's parameters

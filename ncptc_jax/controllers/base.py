@@ -117,18 +117,18 @@ def learning_gains(ctx, Gamma=None):
 
 def window_options(ctx) -> dict:
     """The static options of the excitation window from `[learning]` (t_d, blocks, freeze,
-    eigh, refresh, ie_norm, monitor_eigh), as keyword arguments of a learning controller. freeze = "never"
+    eigh, refresh, monitor_eigh), as keyword arguments of a learning controller. freeze = "never"
     is the law's "fixed" with T_e = inf in the gains (`learning_gains`)."""
     lc = ctx.cfg["learning"]
     freeze = "fixed" if lc["freeze"] == "never" else lc["freeze"]  # "never": "fixed" at T_e = inf (learning_gains)
     return dict(t_d=lc["t_d"], blocks=lc["blocks"], freeze=freeze, eigh=lc["eigh"], refresh=lc["refresh"],
-                ie_norm=lc["ie_normalisation"], monitor_eigh=lc["monitor_eigh"])
+                monitor_eigh=lc["monitor_eigh"])
 
 
 def damping_floor(k0, k0_dt_max, dt, n):
     """(n,) the damping floor in use: k0 capped per period, min(k0, k0_dt_max / dt) (a named
     departure, docs/method.md §12.4): at 1 ms, k0 = 100 s^-1 is k0 dt = 0.1 exactly and
-    unchanged; at 5 ms it becomes 20 s^-1 instead of k0 dt = 0.5, which diverged within
-    85 ms on Case 1."""
+    unchanged; at 5 ms it becomes 20 s^-1 instead of k0 dt = 0.5, which makes Case 1
+    diverge."""
     k0 = np.broadcast_to(np.asarray(k0, float), (n,))
     return np.minimum(k0, k0_dt_max / dt)

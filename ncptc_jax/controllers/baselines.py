@@ -17,13 +17,11 @@ the equations and every assumption). All share these pieces:
            scaling (`gain_scaling`): the nominal inertia Lambda ("Lambda", the default: gains
            as rates, which carry over to any arm) or 1 ("none": gains as torques per unit of
            s, as the paper lists them; the paper's cases set it).
-* GCLFTC   FTSMC's surface; composite learning with fixed-time rates (`rates = "fixed_time"`,
-           alpha in (0, 1) < 1 < beta):
+* GCLFTC   FTSMC's surface; composite learning with fixed-time rates (alpha in (0, 1) < 1 < beta):
            tau = Y theta_hat - S (k0 s + k1 sig^alpha_delta(s) + k2 sig^beta(s)),
            data-term rate c_eps (k1 V_eps^((alpha-1)/2) + k2 V_eps^((beta-1)/2)) on Theta^T Gamma eps
-           (V' <= -a V^((1+alpha)/2) - b V^((1+beta)/2): fixed time); the earlier rates
-           linear in V (`rates = "linear"`): tau = Y theta_hat - (min(k1 + k2 V_s, cap/dt) + k0) S s,
-           data-term rate c_eps (k1 + k2 V_eps). Implicit data step as NCLPTC's; S = Lambda by default.
+           (V' <= -a V^((1+alpha)/2) - b V^((1+beta)/2): fixed time). Implicit data step as
+           NCLPTC's; S = Lambda by default.
 * Slotine-Li   qd_r = qd_d - Lambda_e e, s = qd - qd_r, tau = Y theta_hat - KD Lambda s,
                theta' = -Gamma Y^T s.
 * Composite learning (Pan & Yu)  Slotine-Li + kappa (N_bar - Theta_bar theta_hat) in the
@@ -33,7 +31,7 @@ the equations and every assumption). All share these pieces:
 theta_nom is the nominal parameter vector (order of magnitude) that model-based baselines
 use as their fixed model; Lambda is the nominal diagonal inertia shared with NCLPTC. Every
 mechanism that the papers do not state (the nominal model, the scaling, GCLFTC's damping
-floor, cap and stiff data-term gain) is a named field of the controller's own table.
+floor and stiff data-term gain) is a named field of the controller's own table.
 """
 from __future__ import annotations
 
@@ -86,7 +84,7 @@ def _implicit_data_step(ctrl, Gamma, theta_b, exc, c, quadratic: bool):
 @dataclasses.dataclass(frozen=True)
 class _CompositeData:
     """Shared structure of the learning baselines: the excitation window's static options
-    (learning: t_d, blocks, freeze, eigh, refresh, ie_norm, monitor_eigh; base.window_options) and the
+    (learning: t_d, blocks, freeze, eigh, refresh, monitor_eigh; base.window_options) and the
     initial state."""
 
     arm: Any
@@ -96,7 +94,6 @@ class _CompositeData:
     freeze: str = "fixed"
     eigh: str = "lapack"
     refresh: str = "step"
-    ie_norm: str = "trace"
     monitor_eigh: str = "auto"
 
     @property
@@ -122,7 +119,7 @@ def _cl_data(ctrl, lg, st: CLState, t, q, qd):
     filt = learning.filter_advance(lg.a, ctrl.dt, st.filt, Y1, Y2)
     Wf = learning.filtered_regressor(lg.a, filt, Y1)
     exc = learning.excitation_step(lg, st.exc, Wf, filt.tauf, t, ctrl.dt, ctrl.block_steps, ctrl.freeze, True,
-                            ctrl.monitor_eigh, refresh=ctrl.refresh, step_eigh=ctrl.eigh, ie_norm=ctrl.ie_norm)
+                            ctrl.monitor_eigh, refresh=ctrl.refresh, step_eigh=ctrl.eigh)
     return filt, exc
 
 
@@ -240,12 +237,10 @@ class GCLFTCGains(NamedTuple):
     k1: jax.Array
     k2: jax.Array
     k0: jax.Array
-    alpha: jax.Array      # fixed-time powers alpha < 1 < beta (rates "fixed_time")
+    alpha: jax.Array      # fixed-time powers alpha < 1 < beta
     beta: jax.Array
-    Gamma_s: jax.Array
     S: jax.Array          # (n,) gain scaling: Lambda (default) or ones
     v_floor: jax.Array    # floor of V_eps under its negative power
-    kappa_cap: jax.Array
     eps_gain: jax.Array
     theta_hat0: jax.Array
     tau_max: jax.Array
@@ -254,10 +249,9 @@ class GCLFTCGains(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class GCLFTC(_CompositeData):
-    """rates: 'fixed_time' (fractional powers, the family's statement) or 'linear' (the
-    earlier reconstruction, rates k1 + k2 V)."""
+    """Composite learning with fixed-time rates (fractional powers alpha < 1 < beta, the
+    family's statement)."""
 
-    rates: str = "fixed_time"
     name: str = "gclftc"
     learns: bool = True
 
@@ -273,21 +267,14 @@ class GCLFTC(_CompositeData):
         filt, exc = _cl_data(self, g.learn, st, t, q, qd)
         eps = exc.N_bar - exc.Theta_bar @ st.theta_hat
         V = 0.5 * jnp.sum(eps**2 / g.learn.Gamma)
-        if self.rates == "fixed_time":
-            # V^((alpha-1)/2) -> inf as V -> 0: floored (double-where: finite value and gradient);
-            # the implicit step is stable for any rate, a huge one is a least-squares reset
-            Vf = jnp.where(V > g.v_floor, V, g.v_floor)
-            rate = g.k1 * Vf ** (0.5 * (g.alpha - 1.0)) + g.k2 * Vf ** (0.5 * (g.beta - 1.0))
-        else:
-            rate = g.k1 + g.k2 * V
+        # V^((alpha-1)/2) -> inf as V -> 0: floored (double-where: finite value and gradient);
+        # the implicit step is stable for any rate, a huge one is a least-squares reset
+        Vf = jnp.where(V > g.v_floor, V, g.v_floor)
+        rate = g.k1 * Vf ** (0.5 * (g.alpha - 1.0)) + g.k2 * Vf ** (0.5 * (g.beta - 1.0))
         c = self.dt * g.eps_gain * rate
         b = st.theta_hat - self.dt * g.learn.Gamma * (Y.T @ s)
         theta = learning.project(g.learn, _implicit_data_step(self, g.learn.Gamma, b, exc, c, True))
-        if self.rates == "fixed_time":
-            fb = g.k0 * s + g.k1 * sig_smooth(s, g.alpha, g.delta) + g.k2 * sig(s, g.beta)
-        else:
-            Vs = 0.5 * s**2 / g.Gamma_s
-            fb = (jnp.minimum(g.k1 + g.k2 * Vs, g.kappa_cap / self.dt) + g.k0) * s
+        fb = g.k0 * s + g.k1 * sig_smooth(s, g.alpha, g.delta) + g.k2 * sig(s, g.beta)
         tau = jnp.clip(Y @ theta - g.S * fb, -g.tau_max, g.tau_max)
         filt = learning.filter_commit(filt, tau)
         return tau, CLState(theta, filt, exc), StepInfo(theta, exc.lam_bar, exc.ie_time)
@@ -408,19 +395,16 @@ GCLFTC_SECTION = {
     "delta": Field("float", 0.03, POS, "boundary layer of sig^p in the surface and of sig^alpha in the reaching law"),
     "Ka": Field("vec_n", 3.0, GAIN, "gain of sig^r(e) in the surface"),
     "Kb": Field("vec_n", 2.0, GAIN, "gain of sig^p(e) in the surface"),
-    "rates": Field("str", "fixed_time", ("fixed_time", "linear"),
-                   "fractional powers alpha < 1 < beta (fixed time) or the earlier rates linear in V"),
-    "alpha": Field("float", 0.5, UNIT_OPEN, "fixed-time power alpha < 1 (rates fixed_time)"),
-    "beta": Field("float", 1.5, ABOVE_ONE, "fixed-time power beta > 1 (rates fixed_time)"),
-    "k1": Field("float", 5.0, GAIN, "rate of the alpha term (fixed_time) or constant rate (linear)"),
-    "k2": Field("float", 5.0, GAIN, "rate of the beta term (fixed_time) or rate per unit of V (linear)"),
+    "alpha": Field("float", 0.5, UNIT_OPEN, "fixed-time power alpha < 1"),
+    "beta": Field("float", 1.5, ABOVE_ONE, "fixed-time power beta > 1"),
+    "k1": Field("float", 5.0, GAIN, "rate of the alpha term"),
+    "k2": Field("float", 5.0, GAIN, "rate of the beta term"),
     "eps_gain": Field("float", 1e9, STIFF, "CHOICE borrowed from NCLPTC: multiplier of the data term (implicit step)"),
     "v_floor": Field("float", 1e-20, POS, "floor of V_eps under the power (alpha - 1)/2 < 0"),
     "gain_scaling": Field("str", "Lambda", ("none", "Lambda"),
                           "feedback gains as rates times the nominal inertia ('Lambda') or as torques per unit ('none')"),
     "k0": Field("vec_n", 100.0, GAIN0, "CHOICE borrowed from NCLPTC: damping floor [1/s] (0: off)"),
     "k0_dt_max": Field("float", 0.1, rng(0.0, 2.0, True), "k0 is used as min(k0, k0_dt_max / run.dt)"),
-    "kappa_cap": Field("float", 0.5, rng(0.0, 2.0, True), "cap of (k1 + k2 V_s) dt (rates linear only)"),
 }
 
 
@@ -428,11 +412,10 @@ def _build_gclftc(ctx, g):
     f = ctx.f
     gains = GCLFTCGains(p=f(g["p"]), r=f(g["r"]), delta=f(g["delta"]), Ka=f(g["Ka"]), Kb=f(g["Kb"]),
                         k1=f(g["k1"]), k2=f(g["k2"]), k0=f(damping_floor(g["k0"], g["k0_dt_max"], ctx.dt, ctx.n)),
-                        alpha=f(g["alpha"]), beta=f(g["beta"]), Gamma_s=f(np.ones(ctx.n)), S=_scaling(ctx, g),
-                        v_floor=f(g["v_floor"]), kappa_cap=f(g["kappa_cap"]),
+                        alpha=f(g["alpha"]), beta=f(g["beta"]), S=_scaling(ctx, g), v_floor=f(g["v_floor"]),
                         eps_gain=f(g["eps_gain"]), theta_hat0=ctx.theta_hat0, tau_max=ctx.tau_max,
                         learn=learning_gains(ctx))
-    return GCLFTC(ctx.arm, ctx.dt, rates=g["rates"], **window_options(ctx)), gains
+    return GCLFTC(ctx.arm, ctx.dt, **window_options(ctx)), gains
 
 
 def _slotine_section(composite: bool):

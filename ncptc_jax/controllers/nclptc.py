@@ -72,8 +72,7 @@ class NCLPTC:
     window every step, eq. 25) | 'block' (refreshed once per excitation block, with the
     learning step's eigendecomposition: no eigensolve in the other steps; learning.py);
     recovery: 'reinit' (a joint whose error leaves its bounds gets a restarted performance
-    function, ppf.reinit_outside) | 'none' (the paper's);  ie_norm: the IE test's
-    normalisation, 'trace' | 'scale' (learning.lambda_min_normalised).
+    function, ppf.reinit_outside) | 'none' (the paper's).
     """
 
     arm: Any
@@ -88,7 +87,6 @@ class NCLPTC:
     eigh: str = "lapack"
     refresh: str = "step"
     recovery: str = "reinit"
-    ie_norm: str = "trace"
     monitor_eigh: str = "auto"
     name: str = "nclptc"
     learns: bool = True
@@ -121,7 +119,7 @@ class NCLPTC:
         with jax.named_scope("nclptc_learning"):
             exc = learning.excitation_step(g.learn, st.exc, Wf, filt.tauf, t, dt, self.block_steps,
                                     self.freeze, self.monitor, self.monitor_eigh, refresh=self.refresh,
-                                    step_eigh=self.eigh, ie_norm=self.ie_norm)
+                                    step_eigh=self.eigh)
             if self.learn:
                 theta_hat, _ = learning.composite_update(g.learn, st.theta_hat, exc.Theta_bar, exc.N_bar, Y,
                                                   sl.sigma, dt, self.learning_step, self.eigh,

@@ -177,8 +177,6 @@ def ring_sum_but(blocks, idx):
     return jnp.sum(blocks, axis=0) - blocks[idx]
 
 
-IE_NORMS = ("trace", "scale")
-
 PARAM_SCALE_FLOOR = 1e-3  # relative to the largest parameter magnitude
 
 
@@ -197,28 +195,22 @@ def parameter_scale(theta):
     return np.where(top > 0, np.maximum(a, PARAM_SCALE_FLOOR * top), 1.0)
 
 
-def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi", norm: str = "trace"):
+def lambda_min_normalised(Theta, theta_scale, eigh: str = "jacobi"):
     """The excitation level the IE test compares with sigma (docs/method.md §12.13); no
     gradient flows through it. With D = diag(theta_scale) (the nominal parameter scale),
-
-      norm='trace' (default): lambda_min(D Theta D) / (tr(D Theta D) / m), in [0, 1]:
-        the least excited direction's share of the mean excitation. Dimensionless and
-        independent of the window length, the torque units and the number of parameters,
-        so one sigma means the same on any arm (sigma = 0.06: the least excited
-        combination of relative parameter changes carries at least 6 % of the average);
-      norm='scale': lambda_min(D Theta D) [N^2 m^2 s], the earlier definition, whose size
-        depends on the arm, the window and the torques.
+    lambda_min(D Theta D) / (tr(D Theta D) / m), in [0, 1]: the least excited direction's
+    share of the mean excitation (0 where the trace is 0). Dimensionless and independent
+    of the window length, the torque units and the number of parameters, so one sigma
+    means the same on any arm (sigma = 0.06: the least excited combination of relative
+    parameter changes carries at least 6 % of the average).
 
     eigh: 'jacobi' (fused, see linalg.eigvalsh_min) | 'lapack'."""
-    if norm not in IE_NORMS:
-        raise ValueError(f"norm must be one of {IE_NORMS}, got {norm!r}")
     Tn = theta_scale[:, None] * Theta * theta_scale[None, :]
     Tn = 0.5 * (Tn + Tn.T)
     lam = linalg.eigvalsh_min(Tn, eigh)
-    if norm == "trace":
-        mean = jnp.trace(Tn) / Tn.shape[0]
-        ok = mean > 0
-        lam = jnp.where(ok, lam / jnp.where(ok, mean, 1.0), 0.0)
+    mean = jnp.trace(Tn) / Tn.shape[0]
+    ok = mean > 0
+    lam = jnp.where(ok, lam / jnp.where(ok, mean, 1.0), 0.0)
     return jax.lax.stop_gradient(lam)
 
 
@@ -237,7 +229,7 @@ def scaled_data_matrix(Gamma, Theta_bar):
 
 def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, block_steps: int,
                     freeze: str, monitor: bool = True, eigh: str = "auto", refresh: str = "step",
-                    step_eigh: str = "lapack", ie_norm: str = "trace") -> ExcitationState:
+                    step_eigh: str = "lapack") -> ExcitationState:
     """Accumulate the window, then freeze per eq. (25) ('fixed': Theta_bar = Theta(t) for
     t < T_e) or by data ('best': keep the window with the largest lambda_min so far).
 
@@ -245,8 +237,8 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     window is the running sum of the other K - 1 blocks plus it. Everything that needs the
     whole ring or an eigensolve runs once per block, at the step that completes it
     (`wrap`), inside a `lax.cond`: `wrap` depends only on the step counter, which is not
-    batched, so under vmap it stays a real branch (measured: a per-step eigensolve of the
-    monitor was 58 % of a GPU step at batch 65536). There the K - 1 sum is recomputed
+    batched, so under vmap it stays a real branch (a per-step eigensolve of the monitor
+    would otherwise be a large share of a batched step). There the K - 1 sum is recomputed
     exactly (no drift of a running subtraction), lambda_min is evaluated (the reported
     lambda_min / ie_time have block resolution t_d / K), and with freeze='best' a window can
     be taken.
@@ -264,7 +256,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     count = ex.count + 1
     wrap = count >= block_steps
     # the monitor's solver (`eigh`): 'auto' takes the fused Jacobi sweeps for small m and
-    # LAPACK for large m (the sweeps cost milliseconds at m = 55); inside the cond it cannot
+    # LAPACK for large m (the sweeps' cost grows quickly with m); inside the cond it cannot
     # run concurrently with the learning step's LAPACK call, which depends on the cond's
     # outputs (two concurrent LAPACK eigensolves deadlocked jaxlib 0.10.2's CPU runtime,
     # linalg.eigvalsh_min). The real-time wrapper asks for 'lapack' (one environment, its
@@ -272,7 +264,7 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
     if eigh not in ("auto", "jacobi", "lapack"):
         raise ValueError(f"eigh (the monitor's solver) must be 'auto', 'jacobi' or 'lapack', got {eigh!r}")
     mon = ("jacobi" if Wf.shape[-1] <= 16 else "lapack") if eigh == "auto" else eigh
-    lam = lambda M: lambda_min_normalised(M, g.theta_scale, mon, ie_norm)
+    lam = lambda M: lambda_min_normalised(M, g.theta_scale, mon)
     if freeze not in ("fixed", "best"):
         raise ValueError(f"freeze must be 'fixed' or 'best', got {freeze!r}")
     if refresh not in ("step", "block"):
@@ -310,12 +302,12 @@ def excitation_step(g: LearningGains, ex: ExcitationState, Wf, tauf, t, dt, bloc
         # serves both lambda_min reports, and the learning step's eigendecomposition is
         # recomputed only when Theta_bar changed (a real branch for one environment). The
         # monitor uses the learning step's solver here (LAPACK by default: the fused
-        # Jacobi sweeps cost milliseconds at m = 55), and the two solves are made to run
+        # Jacobi sweeps are costly at large m), and the two solves are made to run
         # one after the other (a data dependence): two concurrent LAPACK eigensolves
         # deadlocked jaxlib 0.10.2's CPU runtime (see linalg.eigvalsh_min).
         win_T, win_N = full_T, full_N
         if monitor or freeze == "best":
-            lam_win = lambda_min_normalised(win_T, g.theta_scale, step_eigh, ie_norm)
+            lam_win = lambda_min_normalised(win_T, g.theta_scale, step_eigh)
         else:
             lam_win = ex.lam_win
         take = (t < g.T_e) if freeze == "fixed" else (lam_win > ex.lam_bar)

@@ -7,8 +7,8 @@ Two methods, chosen statically (`method`):
 * ``"jacobi"``: cyclic Jacobi with the round-robin (parallel) ordering and a fixed number of
   sweeps, written in plain jnp (static permutations, elementwise rotations): no library
   call, so it vectorises over a batch like any other op and never meets LAPACK's threading
-  (see eigvalsh_min). On an H100 it was 2.4x slower than cuSOLVER inside the control loop
-  (README, Performance), so 'lapack' stays the default of the learning step.
+  (see eigvalsh_min). On a GPU it is slower than cuSOLVER inside the control loop, so
+  'lapack' stays the default of the learning step.
   Jacobi converges quadratically; `sweeps` (default 8 for m <= 8, 10 up to 16, 15 above)
   reaches round-off in float32 and float64 on random, repeated-eigenvalue and
   ill-conditioned (1e8) matrices (tests/test_linalg.py). The sweeps run as a loop, the
@@ -101,7 +101,7 @@ def eigvalsh_min(S, method: str = "jacobi", sweeps: int | None = None):
     """Smallest eigenvalue of symmetric S (m, m), no gradient. Jacobi (eigenvalues only)
     by default: it keeps the monitor out of LAPACK, so a control step makes at most one
     library call (two concurrent LAPACK eigensolves per step deadlocked jaxlib 0.10.2's CPU
-    runtime at batch >= 256, reproducibly, on a 2-core machine)."""
+    runtime in batched rollouts)."""
     S = jax.lax.stop_gradient(S)
     if method == "lapack":
         return jnp.linalg.eigvalsh(S)[0]

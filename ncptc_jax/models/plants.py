@@ -73,9 +73,8 @@ class MJXState(NamedTuple):
 class MJXParams(NamedTuple):
     """The traced part of the MJX plant: what a payload change scales (body masses
     (nbody,), body inertias (nbody, 3), joint damping (nv,)). The rest of the mjx.Model is
-    static in MJXPlant.model, so XLA folds it as constants (measured on the 2-core CPU, the
-    6-joint loop: 6.3 ms per step with the whole model traced, against 0.52 ms for bare
-    mjx.step with the model constant)."""
+    static in MJXPlant.model, so XLA folds it as constants, which makes the step much
+    cheaper than with the whole model traced."""
 
     body_mass: jax.Array
     body_inertia: jax.Array
@@ -147,10 +146,9 @@ class MJXPlant:
 @functools.lru_cache(maxsize=32)
 def _jitted_step(plant: MJXPlant):
     """jax.jit of plant._step, one per (equal) plant: its jaxpr is cached by JAX, so every
-    rollout of a comparison or a tuner reuses one trace of MJX's forward dynamics (in an
-    exploratory cProfile on the 2-core CPU, tracing mjx.forward took about 1 s each time,
-    twice per rollout; README, n-link arms). Inside a rollout it is inlined by XLA like any
-    nested jit."""
+    rollout of a comparison or a tuner reuses one trace of MJX's forward dynamics (tracing
+    mjx.forward is expensive, and without the cache it would be traced again in every
+    rollout). Inside a rollout it is inlined by XLA like any nested jit."""
     return jax.jit(plant._step)
 
 
@@ -165,8 +163,7 @@ def rk4_scan(model, d):
     stages with the same arithmetic (stage i at qpos0 + dt (a_i kqvel), qvel0 + (a_i qacc) dt;
     qpos1 = qpos0 + dt sum b_i kqvel_i, qvel1 = qvel0 + (sum b_i qacc_i) dt) but with its
     first stage outside the scan and the other three unrolled: four copies of forward.
-    Tested against mjx.step and mj_step (tests/test_mjx_rk4.py); measured in the README
-    (n-link arms).
+    Tested against mjx.step and mj_step (tests/test_mjx_rk4.py).
 
     model: mjx.Model, d: mjx.Data -> d with qpos, qvel and time advanced by one timestep;
     its other fields are d's (mjx.step would leave those of its last stage, which are not

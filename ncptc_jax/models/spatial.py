@@ -106,9 +106,8 @@ def skew(x):
 
 
 def _mm(A, B):
-    """A @ B for small stacked matrices. (Measured on the 2-core CPU: writing these 3x3
-    products as fused broadcast-and-sum loops made the per-call latency of the 7-joint
-    regressor worse, 26 -> 38-99 us, so they stay library dots.)"""
+    """A @ B for small stacked matrices. They stay library dots: written as fused
+    broadcast-and-sum loops, these 3x3 products made the regressor slower, not faster."""
     return A @ B
 
 
