@@ -1,9 +1,9 @@
 import numpy as np
 
-from ncptc_jax.bench import numpy_ref
 from ncptc_jax.app.api import simulate
 
 from helpers import short_config
+from oracles import numpy_ref
 
 
 def test_numpy_reference_reproduces_the_jax_trajectory():

@@ -1,8 +1,14 @@
-"""`ncptc bench --out DIR [--quick]`: env-steps per second of the full NCLPTC loop
-(plant + controller + learning law) against batch size, for the closed-form 2-link plant
-and the MJX plants (2-link, 6-joint), with references measured in the same process:
-a NumPy implementation of the same loop (one env), bare mjx.step at the same batch, and
-MuJoCo's C mj_step. Writes DIR/bench.json (device named) atomically after every case.
+"""`ncptc bench --out DIR [--quick] [--parts ...]`: env-steps per second of the full NCLPTC
+loop (plant + controller + learning law) against batch size, for the closed-form 2-link
+plant and the MJX plants (2-link, 6-joint), with references measured in the same process:
+bare mjx.step at the same batch and MuJoCo's C mj_step; the n-link regressor and control
+step against MuJoCo's C functions and Pinocchio (`nlink`), a breakdown of the learning
+law's cost (`ablation`) and one control step's latency (`latency`). Writes DIR/bench.json
+(device named) atomically after every case.
+
+This module is what an installed `ncptc bench` needs. The NumPy implementation of the
+same loop, the baseline the JAX loop was compared with (`speedup_vs_numpy_at_1024`), is a
+test oracle kept in the checkout: `python benchmarks/numpy_baseline.py` (benchmarks/README.md).
 """
 from __future__ import annotations
 
@@ -23,9 +29,29 @@ from ncptc_jax.sim import rollout
 from ncptc_jax.app.io import atomic_write_json
 from ncptc_jax.app.shipped import shipped_config
 
+# the parts of `ncptc bench --parts` and the default selection
+PARTS = ("closed", "mjx2", "mjx6", "nlink", "ablation", "latency")
+DEFAULT_PARTS = ("closed", "mjx2", "mjx6", "latency")
+NUMPY_PART = ("numpy: the NumPy baseline is not in the installed package; it runs from a checkout of the "
+              "repository: python benchmarks/numpy_baseline.py [--quick] [--out FILE] (the NumPy loop beside "
+              "the closed-form JAX loop, with speedup_vs_numpy_at_1024)")
 
 
-def _cfg(name, steps, dt=0.001, **over):
+def check_parts(parts: str | None) -> set:
+    """The parts a `--parts` value names (None or empty: DEFAULT_PARTS). ConfigError naming
+    `--parts` for `numpy` (a checkout script now) and for a name that is not a part."""
+    names = [p.strip() for p in (parts or "").split(",") if p.strip()] or list(DEFAULT_PARTS)
+    if "numpy" in names:
+        raise config.ConfigError("--parts", NUMPY_PART)
+    unknown = [p for p in names if p not in PARTS]
+    if unknown:
+        raise config.ConfigError("--parts", f"{','.join(unknown)}: not a part; choose from {','.join(PARTS)}")
+    return set(names)
+
+
+def bench_config(name, steps, dt=0.001, **over):
+    """The shipped config `name` for a benchmark of `steps` steps: metrics only (one
+    sample kept), T_e no longer than the horizon, `over` ("section.key": value) applied."""
     cfg = config.load(shipped_config(name))
     cfg = copy.deepcopy(cfg)
     cfg["run"]["horizon"] = steps * dt
@@ -71,7 +97,7 @@ def _hlo_counts(compiled):
 def loop_case(name, plant, batches, steps, shard=False, unroll=1, sink=None, **over):
     """Rows of the loop benchmark; `sink(rows)` is called after each batch size, so a part
     cut off by a time limit keeps what it measured."""
-    cfg = _cfg(name, steps, **{"plant.kind": plant, **over})
+    cfg = bench_config(name, steps, **{"plant.kind": plant, **over})
     b = build.build(cfg)
     f = rollout.make_rollout(b.scenario, batched=True, unroll=unroll)
     rows = []
@@ -101,7 +127,7 @@ def bare_mjx(name, batches, steps, stepper="mjx"):
 
     stepf = {"mjx": mjx.step, "scan": plants.rk4_scan}[stepper]
 
-    cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
+    cfg = bench_config(name, steps, **{"plant.kind": "mjx"})
     b = build.build(cfg)
     arm_phys = build.make_arm(cfg)
     m = mj_model_for(cfg, arm_phys[2], arm_phys[0])
@@ -130,7 +156,7 @@ def c_mj_step(name, steps):
 
     from ncptc_jax.models.mjcf import mj_model_for
 
-    cfg = _cfg(name, steps, **{"plant.kind": "mjx"})
+    cfg = bench_config(name, steps, **{"plant.kind": "mjx"})
     arm, _, phys = build.make_arm(cfg)
     m = mj_model_for(cfg, phys, arm)
     d = mujoco.MjData(m)
@@ -140,20 +166,9 @@ def c_mj_step(name, steps):
     return steps / (time.perf_counter() - t0)
 
 
-def numpy_reference(steps):
-    from ncptc_jax.bench import numpy_ref
-
-    cfg = _cfg("case1_regulation", steps, **{"run.dtype": "float64"})
-    b = build.build(cfg)
-    g, ref = numpy_ref.gains_from_built(b)
-    t0 = time.perf_counter()
-    numpy_ref.run(g, b.theta, np.asarray(b.params.q0), np.asarray(b.params.qd0), ref, 0.001, steps)
-    return steps / (time.perf_counter() - t0)
-
-
 def step_latency(reps=2000):
     """Single-environment latency of one control step (controller only, jitted, host call)."""
-    cfg = _cfg("case1_regulation", 10)
+    cfg = bench_config("case1_regulation", 10)
     b = build.build(cfg)
     ctrl, g, p = b.scenario.controller, b.params.gains, b.params
     st = ctrl.init(g, 0.0, p.q0, p.qd0, p.ref)
@@ -264,7 +279,7 @@ def nlink_part(quick):
                         **{f"{key}_{q}_us": st[f"{q}_us"] for q in ("p50", "p99", "p999", "max")},
                         f"{key}_compile_s": rt.compile_s})
         # compile time of a (short) rollout of the config, MJX plant for the n-link arms
-        cfg = _cfg(cfg_name, 20)
+        cfg = bench_config(cfg_name, 20)
         b = build.build(cfg)
         t0 = time.perf_counter()
         rollout.make_rollout(b.scenario).lower(b.params).compile()
@@ -290,7 +305,7 @@ def ablation(batch, steps, unrolls=(1, 4)):
     rows = []
     for label, over in ABLATION.items():
         for u in (unrolls if label == "full (lapack eigh)" else (1,)):
-            cfg = _cfg("case1_regulation", steps, **{"plant.kind": "closed_form", **over})
+            cfg = bench_config("case1_regulation", steps, **{"plant.kind": "closed_form", **over})
             b = build.build(cfg)
             f = rollout.make_rollout(b.scenario, batched=True, unroll=u)
             p = rollout.batch_params(b.params, batch)
@@ -310,15 +325,15 @@ def ablation(batch, steps, unrolls=(1, 4)):
 
 
 def main(args):
+    parts = check_parts(getattr(args, "parts", None))
     out = Path(args.out)
-    if "nlink" in ((getattr(args, "parts", None) or "")):
+    if "nlink" in parts:
         # latency figures: each call on the calling thread; this must be set before the
         # CPU client exists (before jax.devices()), later it has no effect
         jax.config.update("jax_cpu_enable_async_dispatch", False)
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
     quick = args.quick
-    parts = set((getattr(args, "parts", None) or "numpy,closed,mjx2,mjx6,latency").split(","))
     over = {"learning.eigh": args.eigh} if getattr(args, "eigh", None) else {}
     if getattr(args, "refresh", None):
         over["learning.refresh"] = args.refresh
@@ -343,16 +358,9 @@ def main(args):
     else:
         batches = [1, 16, 256, 1024, 4096] if not quick else [1, 64, 1024]
     print(f"device {res['device']}", flush=True)
-    if "numpy" in parts:
-        res["numpy_reference_steps_per_s"] = numpy_reference(300 if quick else 1000)
-        print(f"  numpy reference: {res['numpy_reference_steps_per_s']:.4g} steps/s", flush=True)
-        save()
     if "closed" in parts:
         res["closed_form_2link"] = loop_case("case1_regulation", "closed_form", batches, steps,
                                              sink=sink("closed_form_2link"), **over)
-        b1024 = [r for r in res["closed_form_2link"] if r["batch"] == 1024]
-        if b1024 and "numpy_reference_steps_per_s" in res:
-            res["speedup_vs_numpy_at_1024"] = b1024[0]["env_steps_per_s"] / res["numpy_reference_steps_per_s"]
         save()
     if "closed" in parts and len(jax.local_devices()) > 1:
         res["closed_form_2link_sharded"] = loop_case("case1_regulation", "closed_form", batches, steps, shard=True,
@@ -404,7 +412,8 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="out/bench")
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--parts", default=None, help="comma list of numpy,closed,mjx2,mjx6,ablation,latency")
+    ap.add_argument("--parts", default=None,
+                    help=f"comma list of {','.join(PARTS)} (default {','.join(DEFAULT_PARTS)})")
     ap.add_argument("--eigh", default=None, choices=["lapack", "jacobi"], help="override learning.eigh")
     ap.add_argument("--refresh", default=None, choices=["step", "block"], help="override learning.refresh")
     sys.exit(main(ap.parse_args()))

@@ -3,9 +3,12 @@ around the paper's gains, per switch (sat as configured, softsat, tanh), with th
 (forward-mode) derivative against the trend slope (least squares over the scan) and the
 ripple (mean |residual| of a per-rollout quadratic fit, over the mean cost).
 
-    python -m ncptc_jax.bench.tuning_gradients [--out FILE] [--horizon S] [--points N]
+    python benchmarks/tuning_gradients.py [--config FILE] [--out FILE] [--horizon S] [--points N] [--width W]
 
-float64, the [tuning] batch of the config; prints one line per switch and writes JSON.
+float64, the [tuning] batch of the config; prints one line per switch and writes JSON
+(benchmarks/results/tuning/case1_gradient_ripple_cpu2_20261213.json is its output for the
+defaults on the 2-core CPU VM). Run from the repository root (the default --config is a
+path in the checkout).
 """
 from __future__ import annotations
 
@@ -19,9 +22,10 @@ import numpy as np
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="configs/case1_regulation.toml")
-    ap.add_argument("--out", default="tuning/results/gradient_ripple_case1.json")
+    ap.add_argument("--out", default="out/tuning_gradients/gradient_ripple_case1.json")
     ap.add_argument("--horizon", type=float, default=0.5)
     ap.add_argument("--points", type=int, default=26)
     ap.add_argument("--width", type=float, default=0.05, help="scan u0 +- width")

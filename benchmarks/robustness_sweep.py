@@ -10,11 +10,14 @@ horizons:
   * other arm parameters (m1 x 1.3, m2 x 0.7, f x 2) with the controllers' nominal model of
     the shipped arm (controller.theta_nominal fixed to it).
 
-`python -m ncptc_jax.bench.robustness_sweep --out DIR` writes DIR/sweep.json (per variant:
-whether metrics.json was written, diverged, violations, whether the error was back inside
-and stayed to the end, re-entry time, worst parameter error) and prints a table;
-`--set remedies` runs the remedies table of the README (the shipped disturbance and payload
-faults with the robust term, bias torques and an open window) into DIR/remedies.json.
+    python benchmarks/robustness_sweep.py [--out DIR] [--cases case1,case2] [--set sweep|remedies]
+
+writes DIR/sweep.json (per variant: whether metrics.json was written, diverged,
+violations, whether the error was back inside and stayed to the end, re-entry time, worst
+parameter error) and prints a table; `--set remedies` runs the remedies table of the
+README (the shipped disturbance and payload faults with the robust term, bias torques and
+an open window) into DIR/remedies.json. The committed outputs are
+benchmarks/results/robustness/{sweep,remedies}_case1_case2_cpu2_20261215.json.
 """
 from __future__ import annotations
 
@@ -111,7 +114,8 @@ def run_variant(case, idx, name, over, work: Path, source=None):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/robustness_sweep")
     ap.add_argument("--cases", default="case1,case2")
     ap.add_argument("--set", default="sweep", choices=["sweep", "remedies"],

@@ -6,7 +6,9 @@
 # default chunk). Copies each case's tuning.json and log to OUT (few files: the device
 # tool brings back at most 8).
 # BATCH / HELDOUT (optional) replace the configs' training and held-out batch sizes.
-# usage: [CASES="case1_regulation case2_tracking"] [BATCH=256 HELDOUT=256] tuning/gpu_tune.sh WORK OUT [LIMIT_S]
+# usage (from the repository root): [CASES="case1_regulation case2_tracking"] [BATCH=256 HELDOUT=256] \
+#        benchmarks/gpu_tune.sh WORK OUT [LIMIT_S]
+# Committed outputs: benchmarks/results/tuning/*_h100_*.{json,log,png} (benchmarks/results/MANIFEST.toml).
 set -u
 work=${1:?WORK}; out=${2:?OUT}; lim=${3:-280}
 mkdir -p "$work" "$out"

@@ -1,8 +1,11 @@
 """A straightforward NumPy implementation of the same 2-link NCLPTC closed loop, one
 environment at a time: what a user would write without JAX. The derivatives that the
 library takes by jax.jvp (q_dd_r, the reference's derivatives, H_dot qd) are central
-finite differences here. It reproduces the library's trajectory (tested) and is the
-baseline of the benchmarks."""
+finite differences here. It reproduces the library's trajectory
+(tests/test_numpy_reference.py: the test oracle) and is the speed baseline of
+benchmarks/numpy_baseline.py. It lives in the checkout (tests/oracles/), not in the
+installed package: tests import it as `from oracles import numpy_ref` (pytest puts tests/
+on sys.path, as for `helpers`), the benchmark script puts tests/ on sys.path itself."""
 from __future__ import annotations
 
 import math
