@@ -31,7 +31,7 @@ from pathlib import Path
 
 from ncptc_jax.app import build, config
 from ncptc_jax.app.io import atomic_write_json
-from ncptc_jax.tune.loop import to_toml
+from ncptc_jax.app.io import to_toml
 
 CASES = {"case1": "case1_regulation", "case2": "case2_tracking"}
 

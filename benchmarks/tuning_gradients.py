@@ -32,7 +32,6 @@ def main(argv=None):
     a = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     from ncptc_jax.app import config
-    from ncptc_jax.sim import rollout
     from ncptc_jax.app.io import atomic_write_json
     from ncptc_jax.tune import loop
     from ncptc_jax.tune import tuner
@@ -44,15 +43,16 @@ def main(argv=None):
     for sw in ("sat", "softsat", "tanh"):
         cfg = copy.deepcopy(base)
         cfg["nclptc"]["switch"] = sw
-        cfg, b, spec, train, _ = loop.setup(cfg)
+        s = loop.setup(cfg)
+        b, spec, train = s.built, s.spec, s.train
         u0 = {k: jnp.asarray(v, b.dtype) for k, v in tuner.init_u(b.params.gains, spec).items()}
-        roll = jax.jit(jax.vmap(lambda p: rollout.rollout(b.scenario, p).metrics))
+        cost = tuner.make_cost(b.scenario, train, spec)
+        terms = jax.jit(lambda uu: cost(uu)[1][0])
 
-        def per_rollout(uu):
-            p = train._replace(gains=jax.vmap(lambda g: tuner.apply(g, uu, spec))(train.gains))
-            return np.asarray(jax.vmap(lambda m: tuner.rollout_cost(m, spec))(roll(p)))
+        def per_rollout(uu):  # (B,) the cost of each training rollout
+            return np.asarray(tuner.rollout_cost(terms(uu)))
 
-        _, _, grad = jax.jit(tuner.value_and_grad(tuner.make_cost(b.scenario, train, spec), "forward"))(u0)
+        _, _, grad = jax.jit(tuner.value_and_grad(cost, "forward"))(u0)
         row = {"switch": sw, "cost": float(per_rollout(u0).mean())}
         for var in ("lam", "k"):
             ds = np.linspace(-a.width, a.width, a.points)

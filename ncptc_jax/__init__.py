@@ -38,11 +38,21 @@ __all__ = [
 ]
 
 
-def tune(cfg, out, resume: bool = False, iters: int | None = None, progress: bool = True) -> dict:
-    """`ncptc tune` as a function: tune controller.name's gains on the config's [tuning]
-    batch, checkpointing into the folder `out`; returns tuning.json's content."""
+def tune(cfg, out=None, resume: bool = False, budget: float | None = None, progress=None) -> dict:
+    """`ncptc tune` as a function: tune controller.name's gains with every method of the
+    config's [tuning] table (tune.loop.run_tuning). With a folder `out`, the run is
+    checkpointed into out/checkpoint.json (resume=True continues it) and tuning.json,
+    tuned.toml and the curves' figure are written there. Returns the result (with
+    `tuned_config`, the selected gains' complete config)."""
     from pathlib import Path
 
+    from ncptc_jax.app.io import JsonCheckpoint, write_tuning
     from ncptc_jax.tune.loop import run_tuning
 
-    return run_tuning(cfg, Path(out), resume=resume, iters=iters, progress=progress)
+    ckpt = None if out is None else JsonCheckpoint(Path(out) / "checkpoint.json")
+    if ckpt is not None and not resume:
+        ckpt.clear()
+    res = run_tuning(cfg, checkpoint=ckpt, resume=resume, progress=progress, budget=budget)
+    if out is not None:
+        write_tuning(out, res, title=f"{res['controller']}, {cfg.get('_path', '')}")
+    return res

@@ -100,7 +100,14 @@ def cmd_compare(args):
         if args.budget is not None and args.budget < cfg["tuning"]["batch"]:
             raise ConfigError("--budget", f"must be at least tuning.batch = {cfg['tuning']['batch']} rollouts")
         _warn(cfg, names)
-        doc = compare_tuned(cfg, Path(args.out), budget=args.budget, names=names, resume=args.resume)
+        def done(name, entry):
+            p, t = entry["paper"], entry["tuned"]
+            f = lambda x: "-" if x is None else f"{x:.3g}"
+            print(f"  {name:20s} held-out cost {f(p['cost_mean'])} -> {f(t['cost_mean'])} "
+                  f"(violating rollouts {p['rollouts_with_violations']} -> {t['rollouts_with_violations']}), "
+                  f"{entry['wall_s']:.0f} s")
+
+        doc = compare_tuned(cfg, Path(args.out), budget=args.budget, names=names, resume=args.resume, on_done=done)
         print(f"-> {args.out}/comparison_tuned.json ({len(doc['controllers'])} controllers, "
               f"{doc['budget']} training rollouts each)")
         return 0
@@ -215,12 +222,60 @@ def cmd_realtime(args):
     return 0
 
 
+def _tqdm_progress():
+    """A progress callback for the tuner: one tqdm bar per method, in FRE."""
+    from tqdm import tqdm
+
+    bars = {}
+
+    def cb(method, spent, budget, best):
+        if method not in bars:
+            for b in bars.values():
+                b.close()
+            bars[method] = tqdm(total=round(budget), desc=method, unit="FRE")
+        bar = bars[method]
+        bar.n = min(round(spent), bar.total)
+        bar.set_postfix(best=f"{best:.4g}" if best is not None else "-")
+        bar.refresh()
+
+    cb.close = lambda: [b.close() for b in bars.values()]
+    return cb
+
+
 def cmd_tune(args):
     if args.controller is not None:
         _check_controllers([args.controller])
-    from ncptc_jax.tune.loop import main as tune_main
+    cfg = _load(args.config)
+    if args.controller:
+        cfg["controller"]["name"] = args.controller
+    if args.budget is not None:
+        if not (args.budget >= cfg["tuning"]["batch"]):
+            from ncptc_jax.app.config import ConfigError
 
-    return tune_main(args)
+            raise ConfigError("--budget", f"{args.budget!r}: must be at least tuning.batch = {cfg['tuning']['batch']} "
+                              "(forward-rollout equivalents)")
+        cfg["tuning"]["budget"] = float(args.budget)
+    _warn(cfg, [cfg["controller"]["name"]])
+    from ncptc_jax.app.io import JsonCheckpoint, write_tuning
+    from ncptc_jax.tune.loop import run_tuning
+
+    out = Path(args.out)
+    ckpt = JsonCheckpoint(out / "checkpoint.json")
+    if not args.resume:
+        ckpt.clear()
+    cb = _tqdm_progress()
+    try:
+        res = run_tuning(cfg, checkpoint=ckpt, resume=args.resume, progress=cb)
+    finally:
+        cb.close()
+    write_tuning(out, res, title=f"{res['controller']}, {cfg['_path']}")
+    h0 = res["initial"]["heldout"]["cost"]
+    for m, r in res["methods"].items():
+        print(f"  {m:9s} held-out {h0:.4g} -> {r['heldout']['cost']:.4g} (train {r['train_cost']:.4g}; "
+              f"{r['spent']:.0f} FRE, {r['wall_s']:.0f} s; violations {r['heldout']['ppb_violations']})")
+    print(f"tuned.toml: {res['selected_method']} (held-out {res['selected']['heldout']['cost']:.4g}) "
+          f"-> {out}/tuning.json")
+    return 0
 
 
 def cmd_excite(args):
@@ -232,6 +287,8 @@ def cmd_excite(args):
 def cmd_bench(args):
     from ncptc_jax.bench.bench import main as bench_main
 
+    # --parts is checked first (ConfigError, exit 2): `numpy` names the checkout script
+    # benchmarks/numpy_baseline.py, which the installed package does not carry
     return bench_main(args)
 
 
@@ -273,7 +330,7 @@ def main(argv=None):
     p.add_argument("--tuned", action="store_true",
                    help="tune every controller first (CMA-ES, same budget and training batch), then compare "
                         "paper and tuned gains on the same held-out batch")
-    p.add_argument("--budget", type=int, default=None, help="--tuned: training rollouts per controller")
+    p.add_argument("--budget", type=float, default=None, help="--tuned: training rollouts per controller")
     p.add_argument("--resume", action="store_true", help="--tuned: keep the controllers already done")
     p.set_defaults(fn=cmd_compare)
     p = sub.add_parser("validate", parents=[common], help="check a config without running it")
@@ -303,8 +360,9 @@ def main(argv=None):
     p = sub.add_parser("tune", parents=[common], help="tune gains by gradients through batched rollouts")
     p.add_argument("config")
     p.add_argument("--out", default="out/tune")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--iters", type=int, default=None)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.json")
+    p.add_argument("--budget", type=float, default=None,
+                   help="forward-rollout equivalents per method (default tuning.budget)")
     p.add_argument("--controller", default=None,
                    help="tune this controller instead of controller.name (nclptc or any baseline)")
     p.set_defaults(fn=cmd_tune)
@@ -318,7 +376,8 @@ def main(argv=None):
     p.add_argument("--out", default="out/bench")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--parts", default=None,
-                   help="comma list of numpy,closed,mjx2,mjx6,mjx7,nlink,ablation,latency (default all but ablation and nlink)")
+                   help="comma list of closed,mjx2,mjx6,nlink,ablation,latency (default all but ablation and nlink); "
+                        "the NumPy baseline runs from a checkout: python benchmarks/numpy_baseline.py")
     p.add_argument("--eigh", default=None, choices=["lapack", "jacobi"], help="override learning.eigh of the configs")
     p.add_argument("--refresh", default=None, choices=["step", "block"], help="override learning.refresh of the configs")
     p.set_defaults(fn=cmd_bench)

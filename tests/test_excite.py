@@ -125,7 +125,7 @@ def test_excite_command_writes_a_config_that_runs(tmp_path):
     src = tmp_path / "src.toml"
     raw = config.apply_overrides(config.read_raw(ROOT / "configs" / "case2_tracking.toml"),
                                  {**SRC, "excite.iters": 3})
-    from ncptc_jax.tune.loop import to_toml
+    from ncptc_jax.app.io import to_toml
 
     src.write_text(to_toml(raw))
     assert main(["excite", str(src), "--out", str(tmp_path / "ex"), "--no-progress"]) == 0

@@ -57,7 +57,8 @@ def test_readme_example_adds_a_controller_everywhere(pd_gravity):
     cfg = short_config(horizon=0.05, **{"controller.name": "pd_gravity", "tuning.horizon": 0.05,
                                         "tuning.batch": 2, "tuning.heldout": 2})
     cfg["_raw"] = raw_config()
-    _, bt, spec, _, _ = loop.setup(cfg)
+    st = loop.setup(cfg)
+    bt, spec = st.built, st.spec
     u = {k: jnp.asarray(0.5) for k in tuner.tunable("pd_gravity")}
     g = tuner.apply(bt.params.gains, u, spec, "pd_gravity")
     np.testing.assert_allclose(g.KP, bt.params.gains.KP * np.exp(0.5), rtol=1e-6)

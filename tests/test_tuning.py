@@ -1,6 +1,9 @@
+"""The tuner: the tuning maps' constraints, the cost terms, gradients against forward mode
+and central differences (with and without nested checkpointing), the gradient plan, the
+search methods on known problems, budget accounting, resume, and the written outputs."""
 import copy
-import dataclasses
 import json
+import math
 
 import jax
 import jax.flatten_util
@@ -8,59 +11,142 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ncptc_jax.tune import loop
-from ncptc_jax.tune import tuner
-
 from helpers import raw_config
-from ncptc_jax.app.config import validate
+from ncptc_jax.app.config import ConfigError, validate
+from ncptc_jax.sim import rollout
+from ncptc_jax.tune import loop, search, tuner
 
 
 def tiny_cfg(**tun):
     raw = copy.deepcopy(raw_config())
     raw["run"]["dtype"] = "float64"
-    raw["tuning"] = {"iters": 3, "batch": 2, "heldout": 2, "horizon": 0.08, **tun}
+    raw["tuning"] = {"budget": 24.0, "batch": 2, "heldout": 2, "horizon": 0.05, "screen": 2, "grad_cost": 3.0,
+                     "grad_mode": "reverse", **tun}
     cfg = validate(raw)
     cfg["_raw"] = raw
     cfg["_path"] = "tiny"
     return cfg
 
 
-def _check_against_central_differences(cost, u0, mode, h=1e-5):
-    """Every element of the gradient (scalar or per-joint leaves) against central differences."""
-    v, _, g = jax.jit(tuner.value_and_grad(cost, mode))(u0)
-    flat, unravel = jax.flatten_util.ravel_pytree(u0)
-    gflat = jax.flatten_util.ravel_pytree(g)[0]
-    c = jax.jit(lambda x: cost(unravel(x))[0])
-    for i in range(flat.size):
-        e = jnp.zeros_like(flat).at[i].set(h)
-        fd = (float(c(flat + e)) - float(c(flat - e))) / (2 * h)
-        assert np.isfinite(float(gflat[i]))
-        np.testing.assert_allclose(float(gflat[i]), fd, rtol=2e-3, atol=1e-9 + 1e-6 * abs(float(v)))
-    return g
+class MemoryCheckpoint:
+    """The checkpoint callback in memory, optionally interrupting after `stop_after` saves."""
+
+    def __init__(self, stop_after=None):
+        self.state, self.saves, self.stop_after = None, 0, stop_after
+
+    def load(self):
+        return None if self.state is None else json.loads(json.dumps(self.state))
+
+    def save(self, state):
+        self.state = json.loads(json.dumps(state))
+        self.saves += 1
+        if self.stop_after is not None and self.saves >= self.stop_after:
+            raise KeyboardInterrupt  # killed right after this save
 
 
-@pytest.mark.parametrize("mode,per_joint,surrogate", [("forward", False, "none"), ("reverse", False, "none"),
-                                                      ("forward", True, "softsat")])
-def test_gradients_against_central_differences(mode, per_joint, surrogate):
-    cfg, b, spec, train, _ = loop.setup(tiny_cfg(per_joint=per_joint))
-    scn = tuner.surrogate(b.scenario, surrogate)
-    assert scn.controller.switch == ("softsat" if surrogate == "softsat" else "sat")
-    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(b.params.gains, spec).items()}
-    assert u0["k"].shape == ((2,) if per_joint else ())
-    _check_against_central_differences(tuner.make_cost(scn, train, spec), u0, mode)
+def _u0(s):
+    return {k: jnp.asarray(v, s.built.dtype) for k, v in tuner.init_u(s.built.params.gains, s.spec, s.name).items()}
 
 
-def test_surrogate_swaps_only_a_sat_switch():
-    cfg, b, spec, _, _ = loop.setup(tiny_cfg())
-    assert tuner.surrogate(b.scenario, "none") is b.scenario
-    assert tuner.surrogate(b.scenario, "tanh").controller.switch == "tanh"
-    assert tuner.surrogate(b.scenario, "softsat").controller == dataclasses.replace(b.scenario.controller, switch="softsat")
-    cfg2, b2, _, _, _ = loop.setup(_baseline_cfg("ftsmc"))
-    assert tuner.surrogate(b2.scenario, "softsat") is b2.scenario  # no sat switch field: unchanged
-    with pytest.raises(ValueError, match="surrogate"):
-        tuner.surrogate(b.scenario, "sign")
+# ----------------------------------------------------------------------------- nested scans
+@pytest.mark.parametrize("length", [1, 7, 50, 64])
+def test_nested_scan_equals_the_plain_scan_in_value_and_gradient(length):
+    def f(c, _):
+        x, a = c
+        y = jnp.sin(a * x) + 0.1 * x * x
+        return (y, a), y
+
+    def run(a, levels):
+        (x, _), ys = rollout.nested_scan(f, (jnp.asarray(0.3), a), length, levels)
+        return x + jnp.sum(ys**2), ys
+
+    a = jnp.asarray(1.7)
+    ref, ys_ref = run(a, 1)
+    g_ref = jax.grad(lambda a: run(a, 1)[0])(a)
+    for levels in (2, 3, 4):
+        v, ys = run(a, levels)
+        assert ys.shape == (length,)
+        np.testing.assert_allclose(np.asarray(ys), np.asarray(ys_ref), rtol=1e-12, atol=0)
+        np.testing.assert_allclose(float(v), float(ref), rtol=1e-12)
+        np.testing.assert_allclose(float(jax.grad(lambda a: run(a, levels)[0])(a)), float(g_ref), rtol=1e-10)
 
 
+# ----------------------------------------------------------------------------- gradients
+def _central(cost, flat0, unravel, idx, h=1e-5):
+    """Central differences of cost's value in the coordinates idx, (len(idx),): all the
+    shifted points in one jitted, vmapped call."""
+    X = []
+    for i in idx:
+        e = np.zeros(flat0.size)
+        e[i] = h
+        X += [np.asarray(flat0) + e, np.asarray(flat0) - e]
+    c = np.asarray(jax.jit(jax.vmap(lambda x: cost(unravel(x))[0]))(jnp.asarray(np.stack(X))), np.float64)
+    return (c[0::2] - c[1::2]) / (2 * h)
+
+
+@pytest.mark.parametrize("levels", [pytest.param(1, marks=pytest.mark.slow), 2, pytest.param(3, marks=pytest.mark.slow)])
+def test_checkpointed_reverse_equals_forward_mode_and_central_differences(levels):
+    s = loop.setup(tiny_cfg())
+    scn = tuner.surrogate(s.built.scenario, "softsat")
+    u0 = _u0(s)
+    flat0, unravel = jax.flatten_util.ravel_pytree(u0)
+    grads = {}
+    for mode, levels in (("forward", 1), ("reverse", levels)):
+        cost = tuner.make_cost(scn, s.train, s.spec, checkpoint=levels)
+        v, _, g = jax.jit(tuner.value_and_grad(cost, mode))(u0)
+        grads[(mode, levels)] = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
+        assert np.all(np.isfinite(grads[(mode, levels)]))
+    ref = grads[("forward", 1)]
+    for key, g in grads.items():
+        np.testing.assert_allclose(g, ref, rtol=1e-9, atol=1e-14 * np.abs(ref).max(), err_msg=str(key))
+    cost = tuner.make_cost(scn, s.train, s.spec)
+    fd = _central(cost, flat0, unravel, range(flat0.size))
+    np.testing.assert_allclose(ref, fd, rtol=2e-3, atol=1e-9 + 1e-6 * float(v))
+
+
+@pytest.mark.slow
+def test_high_dimensional_map_gradients_agree():
+    """Per-joint k, mu, lam, omega, a diagonal Gamma and T_c (16 variables on the 2-link
+    arm): reverse mode with checkpointing equals forward mode, and central differences on
+    the Gamma entries (the variables the scalar map does not have)."""
+    s = loop.setup(tiny_cfg(per_joint=True, gamma="diagonal"))
+    u0 = _u0(s)
+    assert u0["k"].shape == (2,) and u0["Gamma"].shape == (7,)
+    flat0, unravel = jax.flatten_util.ravel_pytree(u0)
+    assert flat0.size == 4 * 2 + 7 + 1
+    scn = tuner.surrogate(s.built.scenario, "softsat")
+    gf = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec), "forward"))(u0)[2]
+    gr = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec, checkpoint=2), "reverse"))(u0)[2]
+    gf, gr = (np.asarray(jax.flatten_util.ravel_pytree(g)[0]) for g in (gf, gr))
+    np.testing.assert_allclose(gr, gf, rtol=1e-9, atol=1e-14 * np.abs(gf).max())
+    cost = tuner.make_cost(scn, s.train, s.spec)
+    v = float(cost(u0)[0])
+    idx = [i for i in range(flat0.size) if unravel(jnp.eye(flat0.size)[i])["Gamma"].any()]
+    assert len(idx) == 7
+    np.testing.assert_allclose(gf[idx], _central(cost, flat0, unravel, idx), rtol=2e-3, atol=1e-9 + 1e-6 * v)
+
+
+def test_plan_picks_the_mode_by_variables_and_the_depth_by_memory():
+    s = loop.setup(tiny_cfg())
+    one = jax.tree_util.tree_map(lambda x: x[0], s.train.params)
+    scn = s.built.scenario
+    per, carry = tuner.step_residual_bytes(scn, one)
+    assert per > 0 and carry > 0
+    few = tuner.plan_gradient(scn, one, 2, 2, "auto", "auto", 1e6)
+    many = tuner.plan_gradient(scn, one, 2, 70, "auto", "auto", 1e6)
+    assert few.mode == "forward" and many.mode == "reverse" and many.levels == 1
+    full = many.residual_mb
+    assert full == pytest.approx(2 * scn.steps * per / 2**20)
+    two = tuner.plan_gradient(scn, one, 2, 70, "reverse", 2, 1e6)
+    assert two.levels == 2 and two.residual_mb < full
+    tight = tuner.plan_gradient(scn, one, 2, 70, "auto", "auto", two.residual_mb)
+    assert tight.levels == 2 and tight.residual_mb <= two.residual_mb
+    assert tuner.plan_gradient(scn, one, 2, 70, "forward", 3, 1.0).mode == "forward"
+    with pytest.raises(ValueError, match="grad mode"):
+        tuner.plan_gradient(scn, one, 2, 6, "sideways")
+
+
+# ----------------------------------------------------------------------------- tuning maps
 @pytest.mark.parametrize("scale", [-30.0, 0.0, 30.0])
 def test_constraints_hold_exactly_for_any_u(scale):
     spec = tuner.TuneSpec(Tc_floor=0.4)
@@ -73,98 +159,242 @@ def test_constraints_hold_exactly_for_any_u(scale):
         assert iota > 1
         assert float(c["omega"]) >= bound * (1 - 1e-12)
         assert float(c["Tc"]) >= 0.4 and float(c["k"]) > 0 and float(c["mu"]) > 0
+        assert all(np.isfinite(float(v)) for v in c.values())
 
 
-def test_per_joint_constraints_hold_elementwise():
-    spec = tuner.TuneSpec(Tc_floor=0.4, per_joint=True)
+def test_per_joint_and_diagonal_maps_hold_elementwise_and_round_trip():
+    s = loop.setup(tiny_cfg(per_joint=True, gamma="diagonal"))
+    spec = s.spec
     rng = np.random.default_rng(1)
     for scale in (-30.0, 0.0, 30.0):
-        u = {k: jnp.asarray(scale + 5 * rng.normal(size=3)) for k in ("k", "mu", "lam", "omega")}
-        u.update(Tc=jnp.asarray(scale), Gamma=jnp.asarray(scale))
+        u = {k: jnp.asarray(scale + 5 * rng.normal(size=2)) for k in ("k", "mu", "lam", "omega")}
+        u.update(Tc=jnp.asarray(scale), Gamma=jnp.asarray(scale + rng.normal(size=7)))
         c = {k: np.asarray(v, np.float64) for k, v in tuner.constrained(u, spec).items()}
         iota = c["lam"] / (1 + c["mu"])
         bound = 1 / (c["k"] * (iota - 1)) + np.exp(c["lam"] / (2 * np.e)) / c["k"]
-        assert c["k"].shape == (3,) and np.all(iota > 1) and np.all(c["omega"] >= bound * (1 - 1e-12))
+        assert c["k"].shape == (2,) and c["Gamma"].shape == (7,)
+        assert np.all(iota > 1) and np.all(c["omega"] >= bound * (1 - 1e-12)) and np.all(c["Gamma"] > 0)
         om, io = tuner.margins(u, spec)
         assert io == pytest.approx(float(np.min(iota - 1))) and om >= -1e-9
+    # u0 reproduces the configured gains, and the tuned config writes a per-parameter Gamma
+    g0 = s.built.params.gains
+    g = tuner.apply(g0, _u0(s), spec)
+    np.testing.assert_allclose(np.asarray(g.smc.k), np.asarray(g0.smc.k), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g.learn.Gamma), np.asarray(g0.learn.Gamma), rtol=1e-12)
+    from ncptc_jax.controllers.nclptc import log_excess
+
+    u = dict(_u0(s), Gamma=jnp.asarray(log_excess(np.arange(1.0, 8.0), dict(spec.caps)["Gamma"])))
+    out = loop.tuned_config(s.cfg["_raw"], u, spec)
+    np.testing.assert_allclose(out["learning"]["Gamma"], 0.8 * np.arange(1.0, 8.0), rtol=1e-12)
+    b2 = validate(out)
+    assert len(b2["learning"]["Gamma"]) == 7
 
 
-def test_iterates_keep_constraints_from_adversarial_start(tmp_path):
-    cfg = tiny_cfg(lr=5.0)
-    res = loop.run_tuning(cfg, tmp_path, progress=False)
-    for h in res["history"]:
-        assert h["iota_margin"] > 0 and h["omega_margin"] >= -1e-9 and h["Tc"] >= 0.3
-    toml_cfg = (tmp_path / "tuned.toml").read_text()
-    from ncptc_jax.app.config import load
+def test_diagonal_gamma_is_nclptcs_and_a_gamma_list_must_match_the_parameters():
+    cfg = tiny_cfg(gamma="diagonal")
+    cfg["controller"]["name"] = "slotine_li"
+    with pytest.raises(ConfigError, match="tuning.gamma"):
+        loop.setup(cfg)
+    raw = copy.deepcopy(raw_config())
+    raw["learning"]["Gamma"] = [0.8, 0.8]
+    from ncptc_jax.app import build
 
-    p = tmp_path / "t.toml"
-    p.write_text(toml_cfg)
-    load(p)  # the tuned config is a complete, valid config
+    with pytest.raises(ConfigError, match="learning.Gamma"):
+        build.build(validate(raw))
 
 
-def test_resume_equals_uninterrupted(tmp_path):
+# ----------------------------------------------------------------------------- the cost
+def test_cost_terms_are_the_weighted_metrics_and_the_identification_error():
+    cfg = tiny_cfg(w_param=0.5, w_violation=2.0)
+    s = loop.setup(cfg)
+    u0 = _u0(s)
+    c, (terms, met) = tuner.make_cost(s.built.scenario, s.train, s.spec)(u0)
+    tr = jax.vmap(lambda p: rollout.rollout(s.built.scenario, p))(s.train.params)
+    sp = s.spec
+    np.testing.assert_allclose(np.asarray(terms["ise"]), sp.w_ise * np.asarray(met.ise).sum(-1), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(terms["effort"]), sp.w_effort * np.asarray(met.effort).sum(-1), rtol=1e-12)
+    rel = (np.asarray(tr.theta_hat_final) - np.asarray(s.train.theta)) / np.asarray(s.train.theta_scale)
+    np.testing.assert_allclose(np.asarray(terms["param"]), 0.5 * np.mean(rel**2, axis=-1), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(terms["violation"]), 2.0 * np.asarray(met.violation_depth), rtol=1e-12)
+    total = sum(np.asarray(terms[k]) for k in tuner.TERMS)
+    assert float(c) == pytest.approx(float(total.mean()), rel=1e-12)
+    # the batch's true parameters are the payload-scaled nominal ones
+    np.testing.assert_allclose(np.asarray(s.train.theta), np.asarray(s.train.payload)[:, None] * s.built.theta[None],
+                               rtol=1e-12)
+
+
+def test_violation_depth_is_the_integral_of_the_depth_outside():
+    from helpers import short_config
+    from ncptc_jax.app import build
+    from ncptc_jax.laws import ppf as _ppf
+    from ncptc_jax.laws import references
+
+    cfg = short_config(horizon=0.3, **{"run.dtype": "float64", "ppf.chi_inf": [0.001, 0.001], "ppf.T": [0.05, 0.05],
+                                       "nclptc.k0": 0.0, "ppf.recovery": "none"})
+    b = build.build(cfg)
+    tr = rollout.make_rollout(b.scenario)(b.params)
+    m = tr.metrics
+    assert int(m.violations) > 0 and float(m.violation_depth) > 0
+    # recompute from the recorded trajectory: dt sum max(0, -min_j margin_j)
+    p = b.params
+    e0 = p.q0 - references.derivatives(p.ref, jnp.asarray(0.0))[0]
+    d_lo, d_hi = _ppf.bounds_from_initial_error(p.ppf, e0)
+    r = tr.record
+    margins = jax.vmap(lambda t, e: _ppf.transform(p.ppf, d_lo, d_hi, t, e).margin)(r.t, r.q - r.q_d)
+    ref = b.scenario.dt * np.maximum(-np.asarray(margins).min(axis=1), 0.0).sum()
+    assert float(m.violation_depth) == pytest.approx(ref, rel=1e-9)
+    ok = rollout.make_rollout(build.build(short_config(horizon=0.3)).scenario)(build.build(short_config(horizon=0.3)).params)
+    assert int(ok.metrics.violations) == 0 and float(ok.metrics.violation_depth) == 0.0
+
+
+# ----------------------------------------------------------------------------- search methods
+class _Quadratic:
+    """A known problem: c(x) = |x - target|^2 with its exact gradient, as a Problem."""
+
+    def __init__(self, p=3, grad_fre=2.5):
+        self.target = np.linspace(1.0, -2.0, p)
+        f = lambda X: np.sum((np.asarray(X) - self.target) ** 2, axis=-1)
+        g = lambda X: (f(X), 2.0 * (np.asarray(X) - self.target))
+        self.prob = search.Problem(np.zeros(p), lambda x: x, 1, f, g, grad_fre, float(f(np.zeros((1, p)))[0]), 3,
+                                   jnp.float64)
+
+
+def _run(method, prob, stop_at=None):
+    st = method.init(prob)
+    n = 0
+    while not method.done(st):
+        st = method.step(prob, json.loads(json.dumps(st)))  # a JSON round trip, as a checkpoint makes
+        n += 1
+        if stop_at is not None and n == stop_at:
+            return st, n
+    return st, n
+
+
+@pytest.mark.parametrize("method", [search.CMAES(300.0, 0.7), search.GradientSearch(300.0, 0.3, 10.0, screen=4),
+                                    search.RandomSearch(300.0, 1.5)])
+def test_methods_minimise_a_quadratic_within_budget_and_resume(method):
+    q = _Quadratic()
+    st, n = _run(method, q.prob)
+    assert st["spent"] <= 300.0 + 1e-9 and st["best_train"] < float(q.prob.c0)
+    if method.name != "random":
+        assert st["best_train"] < 1e-3
+        np.testing.assert_allclose(st["best_u"], q.target, atol=0.05)
+    # interrupted halfway and continued from its JSON state: the same search
+    half, _ = _run(method, q.prob, stop_at=max(1, n // 2))
+    while not method.done(half):
+        half = method.step(q.prob, json.loads(json.dumps(half)))
+    assert half == st
+
+
+def test_gradient_plan_halves_the_starts_and_fits_the_budget():
+    q = _Quadratic(grad_fre=3.0)
+    m = search.GradientSearch(1000.0, 0.1, 1.0, screen=0, starts=8, rung=2)
+    sched = m.plan(q.prob, 1000.0)
+    assert sched[:2] == [8, 8] and sched[2:4] == [4, 4] and sched[4:6] == [2, 2] and set(sched[6:]) == {1}
+    cost = sum(M * 1 * (3.0 + 1.0) for M in sched)
+    assert cost <= 1000.0 < cost + 4.0
+
+
+# ----------------------------------------------------------------------------- the run
+@pytest.fixture(scope="module")
+def tiny_run():
     cfg = tiny_cfg()
-    a = loop.run_tuning(cfg, tmp_path / "a", iters=3, progress=False)
-    loop.run_tuning(cfg, tmp_path / "b", iters=2, progress=False)
-    bres = loop.run_tuning(cfg, tmp_path / "b", iters=3, resume=True, progress=False)
-    assert len(bres["history"]) == 3
-    for ha, hb in zip(a["history"], bres["history"]):
-        for k in ha:
-            np.testing.assert_allclose(ha[k], hb[k], rtol=1e-12)
-    np.testing.assert_allclose(a["train_final_cost"], bres["train_final_cost"], rtol=1e-12)
-    assert json.loads((tmp_path / "b" / "checkpoint.json").read_text())["iter"] == 3
+    ck = MemoryCheckpoint()
+    return cfg, loop.run_tuning(cfg, checkpoint=ck), ck
 
 
-def test_resume_inside_the_black_box_equals_uninterrupted(tmp_path, monkeypatch):
-    cfg = tiny_cfg(blackbox_chunk=1)
-    a = loop.run_tuning(cfg, tmp_path / "a", iters=2, progress=False)
-    real = loop.atomic_write_json
+def _strip_wall(res):
+    """The result without wall times (they differ between runs)."""
+    r = json.loads(json.dumps({k: v for k, v in res.items() if k not in ("total_wall_s", "gradient")}, default=str))
+    for m in r["methods"].values():
+        m.pop("wall_s")
+    r["curves"] = {k: [[p[0], p[2]] for p in v] for k, v in r["curves"].items()}
+    return r
 
-    def stop_after_first_chunk(path, obj):
-        real(path, obj)
-        if obj.get("blackbox", {}).get("done") == 2:
-            raise KeyboardInterrupt  # killed right after the first chunk was checkpointed
 
-    monkeypatch.setattr(loop, "atomic_write_json", stop_after_first_chunk)
+def test_budget_accounting_adds_up(tiny_run):
+    cfg, res, _ = tiny_run
+    B, budget, g = cfg["tuning"]["batch"], res["budget_fre"], res["gradient"]["grad_fre"]
+    assert g == 3.0 and res["gradient"]["source"] == "tuning.grad_cost"
+    m = res["methods"]
+    assert set(m) == {"gradient", "random", "cma_es"}
+    sched = m["gradient"]["schedule"]
+    n_screen = len(m["gradient"]["screen_c"])
+    assert n_screen == 2
+    assert m["gradient"]["spent"] == pytest.approx(n_screen * B + sum(M * B * (g + 1.0) for M in sched))
+    assert m["gradient"]["rollouts"] == n_screen * B + sum(2 * M * B for M in sched)
+    assert m["random"]["spent"] == m["random"]["n"] * B == (budget // B) * B
+    assert m["cma_es"]["spent"] == m["cma_es"]["gens"] * m["cma_es"]["pop"] * B
+    for name, r in m.items():
+        curve = res["curves"][name]
+        fre = [p[0] for p in curve]
+        assert fre[0] == 0 and fre == sorted(fre) and fre[-1] == pytest.approx(r["spent"]), name
+        assert r["spent"] <= budget + 1e-9 and r["budget"] == budget
+        assert curve[0][2] == pytest.approx(res["initial"]["heldout"]["cost"])
+        assert all(c is None or math.isfinite(c) for _, _, c in curve)
+        # the training cost never rises above the configured gains' (they are the incumbent)
+        assert r["train_cost"] <= res["initial"]["train_cost"] * (1 + 1e-12)
+        terms = r["heldout"]["terms"]
+        assert set(terms) == set(tuner.TERMS)
+        assert r["heldout"]["cost"] == pytest.approx(sum(terms.values()), rel=1e-9)
+        assert len(r["heldout"]["costs"]) == cfg["tuning"]["heldout"]
+
+
+@pytest.mark.parametrize("stop_after", [1, 3, 8, 12])
+def test_resume_equals_uninterrupted(tiny_run, stop_after):
+    """Killed right after the k-th checkpoint (screening, descent, random search, CMA-ES),
+    then resumed from it: the same result as the uninterrupted run."""
+    cfg, res, ck_full = tiny_run
+    assert ck_full.saves > 12
+    ck = MemoryCheckpoint(stop_after=stop_after)
     with pytest.raises(KeyboardInterrupt):
-        loop.run_tuning(cfg, tmp_path / "b", iters=2, progress=False)
-    monkeypatch.setattr(loop, "atomic_write_json", real)
-    st = json.loads((tmp_path / "b" / "checkpoint.json").read_text())
-    assert st["blackbox"]["done"] == 2 < st["blackbox"]["n_eval"]
-    b = loop.run_tuning(cfg, tmp_path / "b", iters=2, resume=True, progress=False)
-    assert b["blackbox"] == a["blackbox"] and b["history"] == a["history"]
+        loop.run_tuning(cfg, checkpoint=ck)
+    ck.stop_after = None
+    resumed = loop.run_tuning(cfg, checkpoint=ck, resume=True)
+    assert _strip_wall(resumed) == _strip_wall(res)
 
 
-def test_per_joint_tune_writes_per_joint_gains_and_the_torque_limit(tmp_path):
+def test_selection_and_the_written_outputs(tiny_run, tmp_path):
     import tomllib
 
-    cfg = tiny_cfg(per_joint=True, iters=2, tau_max=[20.0, 7.0])
-    cfg["_raw"]["tuning"].update(per_joint=True, tau_max=[20.0, 7.0])
-    res = loop.run_tuning(cfg, tmp_path, progress=False)
-    assert res["tau_max"] == [20.0, 7.0] and res["heldout_tau_peak"] <= 20.0
-    assert all(len(h["k"]) == 2 and h["iota_margin"] > 0 for h in res["history"])
-    tuned = tomllib.loads((tmp_path / "tuned.toml").read_text())
-    np.testing.assert_allclose(tuned["nclptc"]["k"], res["final_gains"]["k"], rtol=1e-12)
-    assert tuned["controller"]["tau_max"] == [20.0, 7.0] and "tuning" not in tuned
-    validate(tuned)
-    # tuned.toml holds the method with the lowest training cost (tuning.select = "best")
-    train = {"gradient": res["train_final_cost"], "random": res["blackbox"]["train_cost"],
-             "cma_es": res["cma_es"]["train_cost"]}
-    train = {m: (np.inf if c is None else c) for m, c in train.items()}
+    from ncptc_jax.app.io import write_tuning
+
+    cfg, res, _ = tiny_run
+    train = {m: (np.inf if r["train_cost"] is None else r["train_cost"]) for m, r in res["methods"].items()}
     assert res["selected_method"] == min(train, key=train.get)
-    assert res["selected"]["train_cost"] == pytest.approx(train[res["selected_method"]], rel=1e-12)
-    sel_gains = {"gradient": res["gradient_gains"], "random": res["blackbox"]["gains"],
-                 "cma_es": res["cma_es"]["gains"]}[res["selected_method"]]
-    np.testing.assert_allclose(res["final_gains"]["k"], sel_gains["k"], rtol=1e-12)
-    # and select = "gradient" the gradient tuner's (resumed: the loop and black boxes are done)
-    cfg["tuning"]["select"] = "gradient"
-    res2 = loop.run_tuning(cfg, tmp_path, resume=True, progress=False)
-    assert res2["selected_method"] == "gradient" and res2["history"] == res["history"]
-    np.testing.assert_allclose(res2["final_gains"]["k"], res["gradient_gains"]["k"], rtol=1e-12)
-    tuned2 = tomllib.loads((tmp_path / "tuned.toml").read_text())
-    np.testing.assert_allclose(tuned2["nclptc"]["k"], res["gradient_gains"]["k"], rtol=1e-12)
+    np.testing.assert_allclose(res["final_gains"]["k"], res["methods"][res["selected_method"]]["gains"]["k"], rtol=1e-12)
+    write_tuning(tmp_path, res)
+    tuned = tomllib.loads((tmp_path / "tuned.toml").read_text())
+    assert "tuning" not in tuned
+    np.testing.assert_allclose(tuned["nclptc"]["k"], res["final_gains"]["k"], rtol=1e-12)
+    validate(tuned)
+    doc = json.loads((tmp_path / "tuning.json").read_text())
+    assert doc["selected_method"] == res["selected_method"] and "tuned_config" not in doc
+    assert (tmp_path / "figures" / "tuning_curves.png").stat().st_size > 0
+    ident = res["methods"]["gradient"]["identification"]
+    assert ident is not None and len(ident["worst_final_per_rollout"]) == cfg["tuning"]["heldout"]
 
 
+def test_select_gradient_and_the_torque_limit_are_kept(tmp_path):
+    cfg = tiny_cfg(select="gradient", tau_max=[20.0, 7.0], methods=["gradient", "cma_es"])
+    cfg["_raw"]["tuning"].update(tau_max=[20.0, 7.0])
+    res = loop.run_tuning(cfg)
+    assert res["selected_method"] == "gradient" and set(res["methods"]) == {"gradient", "cma_es"}
+    assert res["tau_max"] == [20.0, 7.0] and res["selected"]["heldout"]["tau_peak"] <= 20.0
+    assert res["tuned_config"]["controller"]["tau_max"] == [20.0, 7.0]
+
+
+def test_bad_tuning_fields_are_config_errors_before_compilation():
+    for tun, field in (({"methods": ["gradient", "bayes"]}, "tuning.methods"), ({"methods": []}, "tuning.methods"),
+                       ({"checkpoint": 9}, "tuning.checkpoint"), ({"checkpoint": "deep"}, "tuning.checkpoint"),
+                       ({"budget": 0.0}, "tuning.budget"), ({"horizon": 0.0505}, "tuning.horizon"),
+                       ({"gamma": "full"}, "tuning.gamma"), ({"surrogate_width": 0.0}, "tuning.surrogate_width"),
+                       ({"iters": 3}, "tuning.iters")):
+        with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+            tiny_cfg(**tun)
+
+
+# ----------------------------------------------------------------------------- baselines
 BASELINES = ["ftsmc", "ftsmppc", "gclftc", "slotine_li", "composite_learning"]
 
 
@@ -176,26 +406,26 @@ def _baseline_cfg(name, **tun):
 
 @pytest.mark.parametrize("name", BASELINES)
 def test_baseline_multipliers_positive_for_any_u_and_identity_at_zero(name):
-    cfg, b, spec, _, _ = loop.setup(_baseline_cfg(name))
-    g0 = b.params.gains
-    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(g0, spec, name).items()}
-    same = tuner.apply(g0, u0, spec, name)
+    s = loop.setup(_baseline_cfg(name))
+    g0 = s.built.params.gains
+    u0 = _u0(s)
+    same = tuner.apply(g0, u0, s.spec, name)
     for a, c in zip(jax.tree_util.tree_leaves(g0), jax.tree_util.tree_leaves(same)):
         np.testing.assert_array_equal(a, c)
     for scale in (-40.0, 40.0):
-        g = tuner.apply(g0, {k: jnp.asarray(scale) for k in u0}, spec, name)
+        g = tuner.apply(g0, {k: jnp.asarray(scale) for k in u0}, s.spec, name)
         for k in tuner.tunable(name):
             leaf = g.learn.Gamma if k == "Gamma" else getattr(g, k)
             assert np.all(np.asarray(leaf) > 0) and np.all(np.isfinite(np.asarray(leaf)))
-    assert tuner.margins(u0, spec, name) == (None, None)
+    assert tuner.margins(u0, s.spec, name) == (None, None)
 
 
 @pytest.mark.parametrize("name", ["slotine_li", "ftsmc"])
 def test_baseline_gradients_against_central_differences(name):
-    cfg, b, spec, train, _ = loop.setup(_baseline_cfg(name))
-    cost = tuner.make_cost(b.scenario, train, spec, name)
-    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(b.params.gains, spec, name).items()}
-    v, _, g = jax.jit(tuner.value_and_grad(cost, "forward"))(u0)
+    s = loop.setup(_baseline_cfg(name))
+    cost = tuner.make_cost(s.built.scenario, s.train, s.spec, name)
+    u0 = _u0(s)
+    v, _, g = jax.jit(tuner.value_and_grad(cost, "reverse"))(u0)
     c = jax.jit(lambda u: cost(u)[0])
     for k in u0:
         h = 1e-5
@@ -203,85 +433,39 @@ def test_baseline_gradients_against_central_differences(name):
         np.testing.assert_allclose(float(g[k]), fd, rtol=2e-3, atol=1e-9 + 1e-6 * abs(float(v)))
 
 
-def test_baseline_tune_writes_a_runnable_config(tmp_path):
-    from ncptc_jax.app.config import validate as _validate
-
-    cfg = _baseline_cfg("composite_learning", iters=2)
-    res = loop.run_tuning(cfg, tmp_path, progress=False)
-    assert res["controller"] == "composite_learning" and len(res["history"]) == 2
-    assert all(h["omega_margin"] is None for h in res["history"])
-    import tomllib
-
-    tuned = tomllib.loads((tmp_path / "tuned.toml").read_text())
+def test_baseline_tune_writes_a_runnable_config():
+    cfg = _baseline_cfg("composite_learning", methods=["gradient", "random"])
+    res = loop.run_tuning(cfg)
+    assert res["controller"] == "composite_learning"
+    tuned = res["tuned_config"]
     assert tuned["controller"]["name"] == "composite_learning"
     mult = res["final_gains"]["KD"]
     base = cfg["_raw"].get("composite_learning", {}).get("KD", 100.0)
     base = base if isinstance(base, list) else [base] * 2
     np.testing.assert_allclose(tuned["composite_learning"]["KD"], np.asarray(base) * mult, rtol=1e-12)
-    _validate(tuned)
+    validate(tuned)
 
 
+@pytest.mark.slow
 def test_tuning_gradients_on_the_mjx_plant():
-    """The same tuner with the arm stepped by MuJoCo MJX: forward-mode gradients of the
-    surrogate cost against central differences (payloads scale the mjx.Model's masses)."""
-    cfg = tiny_cfg(iters=2, horizon=0.02)
+    """The same tuner with the arm stepped by MuJoCo MJX: reverse-mode gradients of the
+    surrogate cost equal forward mode and central differences (payloads scale the
+    mjx.Model's masses)."""
+    cfg = tiny_cfg(horizon=0.02)
     cfg["plant"]["kind"] = "mjx"
     cfg["_raw"]["plant"]["kind"] = "mjx"
-    _, b, spec, train, _ = loop.setup(cfg)
-    assert type(b.scenario.plant).__name__.lower().startswith("mjx")
-    u0 = {k: jnp.asarray(v) for k, v in tuner.init_u(b.params.gains, spec).items()}
-    _check_against_central_differences(tuner.make_cost(tuner.surrogate(b.scenario, "softsat"), train, spec), u0, "forward")
-
-
-def test_cma_es_search_minimises_a_quadratic_and_resumes(tmp_path, monkeypatch):
-    """The CMA-ES wrapper (evosax) on a known problem: a shifted quadratic in a two-leaf u,
-    from u0 = 0 to the minimum at (1, -2, 0.5); checkpointed per generation, a resumed
-    search equals the uninterrupted one."""
-    target = {"a": jnp.asarray([1.0, -2.0]), "b": jnp.asarray(0.5)}
-
-    def cost(u):
-        d = jax.flatten_util.ravel_pytree(jax.tree_util.tree_map(lambda x, y: x - y, u, target))[0]
-        return jnp.sum(d**2), None
-
-    u0 = {"a": jnp.zeros(2), "b": jnp.asarray(0.0)}
-    tc = {"seed": 3, "batch": 1}
-    ck = tmp_path / "a.json"
-    res = loop.cma_es_search(cost, cost, u0, 300, tc, ck, progress=False)
-    assert res["population"] == 4 + int(3 * np.log(3)) and res["rollouts"] == res["generations"] * res["population"]
-    assert res["train"] < 1e-3 < float(cost(u0)[0])
-    np.testing.assert_allclose(np.asarray(res["u"]["a"]), [1.0, -2.0], atol=0.05)
-    rs = [r for r, _ in res["curve"]]
-    assert rs == sorted(rs) and rs[-1] == res["rollouts"]
-    # interrupted after 5 generations, then resumed
-    real = loop.atomic_write_json
-
-    def stop(path, obj):
-        real(path, obj)
-        if obj.get("cma_es", {}).get("done") == 5:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(loop, "atomic_write_json", stop)
-    with pytest.raises(KeyboardInterrupt):
-        loop.cma_es_search(cost, cost, u0, 300, tc, tmp_path / "b.json", progress=False)
-    monkeypatch.setattr(loop, "atomic_write_json", real)
-    res_b = loop.cma_es_search(cost, cost, u0, 300, tc, tmp_path / "b.json", progress=False)
-    assert res_b["curve"] == res["curve"] and res_b["train"] == res["train"]
-
-
-def test_tuning_json_has_curves_for_every_method(tmp_path):
-    cfg = tiny_cfg(iters=2)
-    res = loop.run_tuning(cfg, tmp_path, progress=False)
-    assert set(res["curves"]) == {"gradient", "random", "cma_es"}
-    for method, pts in res["curves"].items():
-        rs = [r for r, _ in pts]
-        assert rs[0] == 0 and rs == sorted(rs), method
-        assert all(c is None or np.isfinite(c) for _, c in pts)
-    assert res["curves"]["gradient"][-1][0] == res["rollouts_used"]
-    assert res["curves"]["random"][-1][0] == res["blackbox"]["rollouts_used"]
-    assert res["curves"]["cma_es"][-1][0] == res["cma_es"]["rollouts_used"] <= res["rollouts_used"]
-    # the curves start at the held-out cost of the starting gains
-    assert res["curves"]["gradient"][0][1] == pytest.approx(res["heldout_initial_cost"])
-    assert (tmp_path / "figures" / "tuning_curves.png").stat().st_size > 0
+    s = loop.setup(cfg)
+    assert type(s.built.scenario.plant).__name__.lower().startswith("mjx")
+    u0 = _u0(s)
+    flat0, unravel = jax.flatten_util.ravel_pytree(u0)
+    scn = tuner.surrogate(s.built.scenario, "softsat")
+    cost = tuner.make_cost(scn, s.train, s.spec, checkpoint=2)
+    gr = jax.jit(tuner.value_and_grad(cost, "reverse"))(u0)[2]
+    gf = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec), "forward"))(u0)[2]
+    gr, gf = (np.asarray(jax.flatten_util.ravel_pytree(g)[0]) for g in (gr, gf))
+    np.testing.assert_allclose(gr, gf, rtol=1e-8, atol=1e-14 * np.abs(gf).max())
+    v = float(cost(u0)[0])
+    np.testing.assert_allclose(gf, _central(cost, flat0, unravel, range(flat0.size)), rtol=2e-3, atol=1e-9 + 1e-6 * v)
 
 
 def test_compare_tuned_gives_every_controller_the_same_budget_and_batches(tmp_path):
@@ -289,26 +473,24 @@ def test_compare_tuned_gives_every_controller_the_same_budget_and_batches(tmp_pa
     from ncptc_jax.tune import fair
 
     cfg = tiny_cfg()
-    doc = fair.compare_tuned(cfg, tmp_path, budget=20, names=["nclptc", "ftsmc"], progress=False)
+    doc = fair.compare_tuned(cfg, tmp_path, budget=20, names=["nclptc", "ftsmc"])
     res = doc["controllers"]
     assert set(res) == {"nclptc", "ftsmc"} and doc["budget"] == 20
     for name, r in res.items():
-        assert r["rollouts_used"] <= 20 or r["generations"] == 1
+        assert r["rollouts_used"] <= 20
         assert r["paper"]["rollouts"] == r["tuned"]["rollouts"] == cfg["tuning"]["heldout"]
         assert r["train_cost_tuned"] <= r["train_cost_paper"] * (1 + 1e-12)  # the configured gains are the incumbent
         assert (tmp_path / f"tuned_{name}.toml").exists()
     # the held-out statistics at the paper gains are those of the tuner's own held-out cost at u = 0
-    c, b, spec, train, held = loop.setup(dict(cfg, controller=dict(cfg["controller"], name="ftsmc")))
-    u0 = tuner.init_u(b.params.gains, spec, "ftsmc")
-    v, _ = tuner.make_cost(b.scenario, held, spec, "ftsmc")(u0)
+    s = loop.setup(cfg, "ftsmc")
+    v, _ = tuner.make_cost(s.built.scenario, s.held, s.spec, "ftsmc")(_u0(s))
     assert res["ftsmc"]["paper"]["cost_mean"] == pytest.approx(float(v), rel=1e-9)
-    costs = res["ftsmc"]["paper"]["costs"]  # every held-out rollout, whose mean is the table's
+    costs = res["ftsmc"]["paper"]["costs"]
     assert len(costs) == cfg["tuning"]["heldout"] and np.mean(costs) == pytest.approx(float(v), rel=1e-9)
     assert (tmp_path / "figures" / "heldout_spread.png").stat().st_size > 0
     md = (tmp_path / "comparison_tuned.md").read_text()
     assert "Paper (configured) gains" in md and "Tuned gains" in md and "| ftsmc |" in md
-    # resume keeps what is done; a bad budget is a config error before anything runs
-    doc2 = fair.compare_tuned(cfg, tmp_path, budget=20, names=["nclptc", "ftsmc"], resume=True, progress=False)
+    doc2 = fair.compare_tuned(cfg, tmp_path, budget=20, names=["nclptc", "ftsmc"], resume=True)
     assert doc2["controllers"] == doc["controllers"]
     assert main(["compare", "case1_regulation", "--tuned", "--budget", "1", "--out", str(tmp_path / "x")]) == 2
 
@@ -317,19 +499,21 @@ def test_tuned_config_of_a_config_with_scalar_per_joint_fields(tmp_path):
     """A config may give a per-joint field as one number (the VP-6242's ppf.chi0): the
     tuned config written from it is complete and valid, and keeps the tuned gains and the
     tuning torque limit (regression: tuned_config read len(ppf.chi0))."""
+    from ncptc_jax.app.config import load
+    from ncptc_jax.app.io import to_toml
+
     raw = copy.deepcopy(raw_config())
     raw["ppf"]["chi0"] = 0.2
     raw["initial"]["e0"] = 0.05
     raw["tuning"] = {"tau_max": 30.0}
     cfg = validate(raw)
     cfg["_raw"] = raw
-    _, b, spec, _, _ = loop.setup(cfg)
-    u = tuner.init_u(b.params.gains, spec)
-    out = loop.tuned_config(cfg["_raw"], u, spec)
+    s = loop.setup(cfg)
+    u = tuner.init_u(s.built.params.gains, s.spec)
+    out = loop.tuned_config(cfg["_raw"], u, s.spec)
     assert out["controller"]["tau_max"] == 30.0 and "tuning" not in out
-    c = tuner.constrained(u, spec)
+    c = tuner.constrained(u, s.spec)
     np.testing.assert_allclose(out["nclptc"]["k"], np.asarray(c["k"]), rtol=1e-12)
     p = tmp_path / "t.toml"
-    p.write_text(loop.to_toml(out))
-    from ncptc_jax.app.config import load
+    p.write_text(to_toml(out))
     load(p)

@@ -25,7 +25,8 @@ from ncptc_jax.laws import learning, ppf
 # A field spec: (kind, default, constraint) or a registry.Field (the same three and a doc
 # line). kind: 'float' | 'int' | 'str' | 'bool' | 'vec_n' (float or list of n floats) |
 # 'vec' (list of floats, any length) | 'mat' | 'any'. constraint: None, a (lo, hi, lo_open,
-# hi_open) range, or a tuple of allowed strings. The common tables are here; each
+# hi_open) range, or a tuple of allowed strings. 'float_or_vec': one number, or a list of
+# numbers whose length is checked where it is known (learning.Gamma: one per parameter). The common tables are here; each
 # controller's table is its registry entry's `section` (SCHEMA below merges them).
 COMMON: dict[str, dict[str, tuple]] = {
     "run": {
@@ -104,7 +105,9 @@ COMMON: dict[str, dict[str, tuple]] = {
         "theta_nominal": ("vec", [], None),
     },
     "learning": {
-        "Gamma": ("float", REQUIRED, GAIN),
+        # one number for every parameter, or one per estimated parameter (the tuner writes
+        # a diagonal Gamma this way); times theta_nominal^2 with Gamma_scaling = "nominal_squared"
+        "Gamma": ("float_or_vec", REQUIRED, GAIN),
         "Gamma_scaling": ("str", "nominal_squared", ("nominal_squared", "identity")),
         "a": ("float", 20.0, GAIN), "t_d": ("float", 1.2, POS), "blocks": ("int", 12, _rng(1, 1000)),
         "T_e": ("float", REQUIRED, NONNEG), "freeze": ("str", "fixed", ("fixed", "best", "never")),
@@ -125,17 +128,46 @@ COMMON: dict[str, dict[str, tuple]] = {
         "bias_scale": ("float", 1.0, POS),  # [N m] their nominal scale (Gamma, box, IE normalisation)
     },
     "tuning": {
-        "iters": ("int", 30, _rng(1, 100_000)), "batch": ("int", 8, _rng(1, 1 << 20)),
-        "heldout": ("int", 16, _rng(1, 1 << 20)), "lr": ("float", 0.05, POS), "clip": ("float", 1.0, POS),
-        "grad_mode": ("str", "forward", ("forward", "reverse")),
+        # the budget of every method, in forward-rollout equivalents (tune/search.py): a
+        # training rollout is 1, a gradient of the batch B x its measured cost ratio
+        "budget": ("float", 1280.0, _rng(1.0, 1e9)), "batch": ("int", 8, _rng(1, 1 << 20)),
+        "heldout": ("int", 16, _rng(1, 1 << 20)),
+        "methods": ("any", ["gradient", "random", "cma_es"], None),
+        # the gradient tuner: screening points (scrambled Sobol, box of half-width
+        # screen_radius in the tuning map's log coordinates), then adam from the best
+        # `starts` at once, halving them every `rung` iterations
+        "screen": ("int", 16, _rng(0, 1 << 16)), "screen_radius": ("float", 2.0, _rng(0.0, 20.0)),
+        "starts": ("int", 1, _rng(1, 1024)), "rung": ("int", 4, _rng(1, 100_000)),
+        # the gradient tuner evaluates its iterates' training cost every eval_every iterations
+        # (and at each halving and the last), choosing among the evaluated ones
+        "eval_every": ("int", 1, _rng(1, 100_000)),
+        "lr": ("float", 0.1, POS), "clip": ("float", 1.0, POS),
+        # 'auto': forward or reverse mode by the number of variables (tune/tuner.py: plan_gradient)
+        "grad_mode": ("str", "auto", ("auto", "forward", "reverse")),
+        # reverse mode's nested checkpointing depth (sim/rollout.py: nested_scan); 'auto': the
+        # smallest depth whose residuals fit grad_memory_mb
+        "checkpoint": ("any", "auto", None), "grad_memory_mb": ("float", 2048.0, _rng(1.0, 1e7)),
+        # FRE of one gradient per batch member; 0: measured in the run (loop.calibrate)
+        "grad_cost": ("float", 0.0, _rng(0.0, 1e4)),
+        "grad_surrogate": ("str", "softsat", ("softsat", "tanh", "none")),
+        "surrogate_width": ("float", 0.5, _rng(0.0, 1.0, True)),
+        # the black boxes' step size in the same coordinates (random search u0 + sigma N(0, I),
+        # CMA-ES's initial sigma)
+        "sigma": ("float", 0.7, POS),
         "blackbox_chunk": ("int", 1, _rng(1, 1 << 16)), "per_joint": ("bool", False, None),
-        # the gains tuned.toml holds: "best", the lowest training cost of the gradient tuner,
-        # random search and CMA-ES; "gradient", the gradient tuner's (docs/method.md §13)
+        # NCLPTC's Gamma: 'scalar' one multiplier, 'diagonal' one per estimated parameter
+        "gamma": ("str", "scalar", ("scalar", "diagonal")),
+        # the gains tuned.toml holds: "best", the lowest training cost of the methods run;
+        # "gradient", the gradient tuner's (docs/method.md §13)
         "select": ("str", "best", ("best", "gradient")),
-        "tau_max": ("vec_n", INF, POS), "grad_surrogate": ("str", "softsat", ("softsat", "tanh", "none")), "e0_spread": ("float", 0.5, _rng(0.0, 1.0)),
+        "tau_max": ("vec_n", INF, POS), "e0_spread": ("float", 0.5, _rng(0.0, 1.0)),
         "payload_spread": ("float", 0.2, _rng(0.0, 0.9)), "Tc_floor": ("float", 0.3, POS),
         "horizon": ("float", 2.0, POS), "w_ise": ("float", 1.0, NONNEG), "w_effort": ("float", 1e-4, NONNEG),
-        "w_tv": ("float", 1e-5, NONNEG), "w_barrier": ("float", 1e-3, NONNEG), "seed": ("int", 1, _rng(0, 2**31 - 1)),
+        "w_tv": ("float", 1e-5, NONNEG), "w_barrier": ("float", 1e-3, NONNEG),
+        # identification-aware cost: the mean squared relative error of the parameters at the
+        # end of the rollout, and the integral of the depth of bound violations
+        "w_param": ("float", 0.0, NONNEG), "w_violation": ("float", 0.0, NONNEG),
+        "seed": ("int", 1, _rng(0, 2**31 - 1)),
     },
     "faults": {
         "d_amp": ("vec_n", 0.0, NONNEG), "d_freq": ("vec_n", 0.0, NONNEG), "d_phase": ("vec_n", 0.0, None),
@@ -254,6 +286,15 @@ def _coerce(field, kind, v, c, n):
             raise ConfigError(field, f"expected a number or a list of {n} numbers, got {v!r}")
         if len(v) != n:
             raise ConfigError(field, f"expected {n} values (one per joint), got {len(v)}")
+        for i, x in enumerate(v):
+            _check_finite(f"{field}[{i}]", x)
+            _check_number(f"{field}[{i}]", float(x), c)
+        return np.asarray(v, dtype=np.float64)
+    if kind == "float_or_vec":
+        if _is_num(v):
+            return _coerce(field, "float", v, c, n)
+        if not isinstance(v, list) or not v or not all(_is_num(x) for x in v):
+            raise ConfigError(field, f"expected a number or a non-empty list of numbers, got {v!r}")
         for i, x in enumerate(v):
             _check_finite(f"{field}[{i}]", x)
             _check_number(f"{field}[{i}]", float(x), c)
@@ -431,8 +472,26 @@ def _check_relations(c: dict) -> None:
         for i in range(n):
             if not ex["q_min"][i] < ex["q_max"][i]:
                 raise ConfigError(f"excite.q_min[{i}]", f"must be < excite.q_max[{i}] = {ex['q_max'][i]:g}")
+    _check_tuning(c["tuning"])
+    th = c["tuning"]["horizon"] / r["dt"]
+    if abs(th - round(th)) > 1e-6 * max(1.0, th) or round(th) < 1:
+        raise ConfigError("tuning.horizon", f"must be a whole number (>= 1) of steps of run.dt = {r['dt']:g}")
     if c["plant"]["kind"] == "mjx" and c["faults"]["payload_time"] != INF:
         raise ConfigError("faults.payload_time", "payload changes are supported on the closed-form plant only")
+
+
+TUNING_METHODS = ("gradient", "random", "cma_es")
+
+
+def _check_tuning(tc: dict) -> None:
+    ms = tc["methods"]
+    if not isinstance(ms, list) or not ms or not all(isinstance(m, str) and m in TUNING_METHODS for m in ms) \
+            or len(set(ms)) != len(ms):
+        raise ConfigError("tuning.methods", f"{ms!r}: must be a non-empty list of distinct names from "
+                          f"{list(TUNING_METHODS)}")
+    ck = tc["checkpoint"]
+    if not (ck == "auto" or (isinstance(ck, int) and not isinstance(ck, bool) and 1 <= ck <= 4)):
+        raise ConfigError("tuning.checkpoint", f"{ck!r}: must be 'auto' or an integer depth in [1, 4]")
 
 
 def check_controller(name, field: str = "controller") -> str:

@@ -167,19 +167,25 @@ def latency_figure(lat_us, period_us, path, title=""):
 
 
 def tuning_curves_figure(curves: dict, path, title=""):
-    """Best held-out cost so far against rollouts spent, one line per tuning method
-    (tuning.json `curves`: {method: [[rollouts, heldout_cost or None], ...]})."""
-    fig, a = plt.subplots(figsize=(6.4, 3.6))
+    """Best held-out cost so far of each tuning method against its budget spent (forward-
+    rollout equivalents, left) and against its own wall time (right) (tuning.json
+    `curves`: {method: [[fre, wall_s, heldout_cost or None], ...]})."""
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.6), sharey=True)
     for i, (method, pts) in enumerate(curves.items()):
-        pts = [(r, c) for r, c in pts if c is not None]
-        if pts:
-            r, c = zip(*pts)
-            a.step(r, c, where="post", label=method, color=f"C{i}")
-    a.set_xlabel("rollouts (training batch members simulated)")
-    a.set_ylabel("held-out cost of the best so far")
-    a.set_yscale("log")
-    a.legend(fontsize=8)
-    a.set_title(title, fontsize=9)
+        pts = [p for p in pts if p[2] is not None]
+        if not pts:
+            continue
+        fre, wall, c = zip(*pts)
+        axes[0].step(fre, c, where="post", label=method, color=f"C{i}")
+        axes[1].step(wall, c, where="post", label=method, color=f"C{i}")
+    axes[0].set_xlabel("budget spent [forward-rollout equivalents]")
+    axes[1].set_xlabel("wall time of the method [s]")
+    axes[0].set_ylabel("held-out cost of the best so far")
+    for a in axes:
+        a.set_yscale("log")
+        a.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
     _save(fig, path)
 
 

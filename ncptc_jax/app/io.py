@@ -74,3 +74,56 @@ def atomic_savefig(fig, path, **kw) -> None:
     buf = _io.BytesIO()
     fig.savefig(buf, format="png", **kw)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def to_toml(d: dict) -> str:
+    """A config dict (tables of scalars, strings, lists, nested lists) as TOML text."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (list, tuple, np.ndarray)):
+            return "[" + ", ".join(val(x) for x in list(v)) + "]"
+        if isinstance(v, (float, np.floating)):
+            return repr(float(v)) if np.isfinite(v) else ("inf" if v > 0 else "-inf")
+        return str(v)
+    out = []
+    for sec, tab in d.items():
+        if not isinstance(tab, dict):
+            out.insert(0, f"{sec} = {val(tab)}")
+            continue
+        out.append(f"[{sec}]")
+        for k, v in tab.items():
+            out.append(f"{k} = {val(v)}")
+        out.append("")
+    return "\n".join(out)
+
+
+class JsonCheckpoint:
+    """A resumable run's state in one JSON file, replaced atomically at every save (the
+    tuner's `checkpoint` callback: load() -> dict | None, save(dict))."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+
+    def load(self):
+        return json.loads(self.path.read_text()) if self.path.exists() else None
+
+    def save(self, state: dict) -> None:
+        atomic_write_json(self.path, state)
+
+    def clear(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def write_tuning(out, result: dict, title: str = "") -> None:
+    """A tune's outputs in the folder `out`: tuned.toml (result['tuned_config']),
+    figures/tuning_curves.png, and tuning.json (the rest of the result; written last, so
+    that its presence marks a complete run)."""
+    from ncptc_jax.app.figures import tuning_curves_figure
+
+    out = Path(out)
+    atomic_write_text(out / "tuned.toml", to_toml(result["tuned_config"]))
+    tuning_curves_figure(result["curves"], out / "figures" / "tuning_curves.png", title=title)
+    atomic_write_json(out / "tuning.json", {k: v for k, v in result.items() if k != "tuned_config"})

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ncptc_jax.controllers import registry
 from ncptc_jax.laws import learning
 
 
@@ -99,7 +100,11 @@ def learning_gains(ctx, Gamma=None):
     metrics)."""
     lc, scale, m = ctx.cfg["learning"], ctx.scale, ctx.m
     if Gamma is None:
-        Gamma = lc["Gamma"] * (scale**2 if lc["Gamma_scaling"] == "nominal_squared" else np.ones(m))
+        G = np.asarray(lc["Gamma"], np.float64)
+        if G.ndim == 1 and G.shape != (m,):
+            raise registry.ConfigError("learning.Gamma", f"must be one number or {m} numbers (one per estimated "
+                                       f"parameter); got {G.shape[0]}")
+        Gamma = G * (scale**2 if lc["Gamma_scaling"] == "nominal_squared" else np.ones(m))
     upper = lc["box"] * np.maximum(scale, 1e-6)
     lower = np.zeros(m) if lc["lower"] == "zero" else -upper
     nb = getattr(ctx.arm, "n_bias", 0)

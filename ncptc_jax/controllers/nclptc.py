@@ -63,7 +63,8 @@ class NCLPTC:
     """Static structure of NCLPTC.
 
     arm: the arm protocol (regressor);  dt: control period [s];  t_d: window [s];
-    blocks: K of the excitation ring;  switch: 'sat' | 'tanh' | 'softsat';  learning_step:
+    blocks: K of the excitation ring;  switch: 'sat' | 'tanh' | 'softsat';  switch_width: the
+    half-width r of softsat's transition (_numerics.soft_sat; the tuner's surrogate);  learning_step:
     'implicit' | 'explicit';  freeze: 'fixed' | 'best';  learn: False freezes theta_hat
     (pure predefined-time control with a fixed model);  monitor: compute lambda_min each step;
     eigh: 'lapack' | 'jacobi', the eigensolver of the learning step (linalg);  monitor_eigh:
@@ -90,6 +91,7 @@ class NCLPTC:
     monitor_eigh: str = "auto"
     name: str = "nclptc"
     learns: bool = True
+    switch_width: float = 0.5
 
     @property
     def block_steps(self) -> int:
@@ -110,7 +112,7 @@ class NCLPTC:
             if self.recovery == "reinit":
                 pp, _ = reinit_outside(pp, st.d_lo, st.d_hi, t, q - references.derivatives(ref, t)[0],
                                        g.recovery_fraction)
-            sl = sliding(pp, g.smc, st.d_lo, st.d_hi, ref, t, q, qd, self.switch)
+            sl = sliding(pp, g.smc, st.d_lo, st.d_hi, ref, t, q, qd, self.switch, self.switch_width)
         with jax.named_scope("nclptc_regressor"):
             Y = arm.regressor(q, qd, sl.qd_r, sl.qdd_r)
             Y1, Y2 = learning.split_regressor(arm, q, qd)
@@ -230,49 +232,84 @@ def time_bound(cfg):
     return float(np.max(g["Ts"])) + float(g["Tc"]) + float(cfg["learning"]["T_e"])
 
 
-def softplus_inv(y):
-    y = np.asarray(y, dtype=np.float64)
-    return np.where(y > 30, y, np.log(np.expm1(np.maximum(y, 1e-12))))
+# Upper bounds of each excess (the default of TuneSpec.caps; `caps_for` widens one to 4x a
+# configured value above it): they keep every tuned gain finite and inside the config's
+# ranges (gains <= 1e6, lam <= 100; with mu <= 6.05 and iota <= 4.001, lam <= 28.3, so
+# omega's bound e^{lam/2e}/k stays below 1e6 for k >= k_min).
+CAPS = {"k": 1e4, "mu": 6.0, "lam": 3.0, "omega": 1e4, "Tc": 100.0, "Gamma": 1e4}
+
+
+def capped_exp(u, cap):
+    """An excess over a floor from its log u, softly bounded: 1 / (e^{-u} + 1/cap), i.e.
+    e^u (to 1 + e^u/cap) well below the cap, cap as u -> inf; finite with finite derivatives
+    for every u."""
+    return 1.0 / (jnp.exp(-jnp.clip(u, -60.0, 60.0)) + 1.0 / cap)
+
+
+def log_excess(y, cap=math.inf):
+    """The inverse of capped_exp (NumPy): u with capped_exp(u, cap) = y, for y in (0, cap)
+    (y floored at 1e-12, capped at cap (1 - 1e-9))."""
+    y = np.minimum(np.maximum(np.asarray(y, dtype=np.float64), 1e-12), cap * (1 - 1e-9))
+    return -np.log(1.0 / y - 1.0 / cap)
 
 
 class PredefinedTimeTuning:
     """NCLPTC's tuning map (docs/method.md §13): unconstrained u -> gains that satisfy the
-    predefined-time constraints *by construction* at every iterate:
+    predefined-time constraints *by construction* at every iterate. Each u is the log of a
+    gain's excess over its floor, so a step du is a relative change of that excess, the
+    same on every scale (E(u) = capped_exp(u, CAPS[name]) ~ e^u below its cap):
 
-        k     = k_min + softplus(u_k)
-        mu    = mu_min + softplus(u_mu)
-        lam   = (1 + mu) (1 + iota_margin_min + softplus(u_l))  ->  iota = lam/(1+mu) > 1
-        omega = bound(k, lam, mu) + softplus(u_w)               ->  omega >= 1/(k(iota-1)) + e^{lam/2e}/k
-        Tc    = Tc_floor + softplus(u_tc)                       ->  Tc >= user floor
-        Gamma = Gamma_0 exp(u_g)  (a multiplier of the configured per-parameter Gamma)
+        k     = k_min + E(u_k)
+        mu    = mu_min + E(u_mu)
+        lam   = (1 + mu) (1 + iota_margin_min + E(u_lam))  ->  iota = lam/(1+mu) > 1
+        omega = bound(k, lam, mu) + E(u_omega)              ->  omega >= 1/(k(iota-1)) + e^{lam/2e}/k
+        Tc    = Tc_floor + E(u_Tc)                          ->  Tc >= the user's floor
+        Gamma = Gamma_0 E(u_Gamma)   (a multiplier of the configured per-parameter Gamma)
 
-    spec: the tuner's TuneSpec (k_min, mu_min, iota_margin_min, Tc_floor, per_joint: k, mu,
-    lam, omega one per joint, else one shared scalar each)."""
+    The caps keep every gain finite and inside the config's ranges for any u. spec: the tuner's TuneSpec
+    (k_min, mu_min, iota_margin_min, Tc_floor; per_joint: k, mu, lam, omega one per joint
+    (n,), else one shared scalar each; gamma: 'scalar', one multiplier, or 'diagonal', one
+    per estimated parameter (m,))."""
 
     names = ("k", "mu", "lam", "omega", "Tc", "Gamma")
 
-    def init_u(self, gains, spec):
+    def excesses(self, gains, spec) -> dict:
+        """The configured gains' excess over each floor (NumPy; joint-averaged without
+        per_joint)."""
         smc = gains.smc
         red = (lambda x: np.asarray(x, np.float64)) if spec.per_joint else (lambda x: float(np.mean(x)))
         k, mu, lam, om = red(smc.k), red(smc.mu), red(smc.lam), red(smc.omega)
         iota = lam / (1 + mu)
         bound = np.asarray(omega_bound(k, lam, mu), np.float64)
-        inv = lambda y: softplus_inv(np.maximum(y, 1e-6))
-        out = {"k": inv(k - spec.k_min), "mu": inv(mu - spec.mu_min), "lam": inv(iota - 1 - spec.iota_margin_min),
-               "omega": inv(om - bound)}
+        return {"k": k - spec.k_min, "mu": mu - spec.mu_min, "lam": iota - 1 - spec.iota_margin_min,
+                "omega": om - bound, "Tc": float(gains.Tc) - spec.Tc_floor, "Gamma": 1.0}
+
+    def caps_for(self, gains, spec) -> tuple:
+        """TuneSpec.caps for these configured gains: CAPS, each widened to 4x the configured
+        excess where that is larger (so u0 reproduces the configured controller)."""
+        ex = self.excesses(gains, spec)
+        return tuple((k, float(max(CAPS[k], 4.0 * float(np.max(ex[k]))))) for k in self.names)
+
+    def init_u(self, gains, spec):
+        ex = self.excesses(gains, spec)
+        C = dict(spec.caps) if spec.caps else CAPS
+        out = {key: log_excess(ex[key], C[key]) for key in ("k", "mu", "lam", "omega")}
         out = {key: (v.tolist() if spec.per_joint else float(v)) for key, v in out.items()}
-        out["Tc"] = float(softplus_inv(max(float(gains.Tc) - spec.Tc_floor, 1e-6)))
-        out["Gamma"] = 0.0
+        out["Tc"] = float(log_excess(ex["Tc"], C["Tc"]))
+        m = int(np.shape(gains.learn.Gamma)[0])
+        g1 = float(log_excess(1.0, C["Gamma"]))  # the multiplier 1
+        out["Gamma"] = [g1] * m if spec.gamma == "diagonal" else g1
         return out
 
     def constrained(self, u, spec):
-        sp = jax.nn.softplus
-        k = spec.k_min + sp(u["k"])
-        mu = spec.mu_min + sp(u["mu"])
-        lam = (1.0 + mu) * (1.0 + spec.iota_margin_min + sp(u["lam"]))
-        omega = omega_bound(k, lam, mu) + sp(u["omega"])
-        Tc = spec.Tc_floor + sp(u["Tc"])
-        return dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=jnp.exp(u["Gamma"]))
+        C = dict(spec.caps) if spec.caps else CAPS
+        E = lambda key: capped_exp(u[key], C[key])
+        k = spec.k_min + E("k")
+        mu = spec.mu_min + E("mu")
+        lam = (1.0 + mu) * (1.0 + spec.iota_margin_min + E("lam"))
+        omega = omega_bound(k, lam, mu) + E("omega")
+        Tc = spec.Tc_floor + E("Tc")
+        return dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=E("Gamma"))
 
     def apply(self, gains, u, spec):
         c = self.constrained(u, spec)
@@ -290,11 +327,14 @@ class PredefinedTimeTuning:
         return float(jnp.min(om)), float(jnp.min(iota - 1.0))
 
     def write_config(self, raw, values, name, section):
-        # k, mu, lam, omega are per-joint fields that also accept one number for every joint
+        # k, mu, lam, omega are per-joint fields that also accept one number for every joint;
+        # learning.Gamma one number or one per parameter
         raw["nclptc"].update(k=values["k"], mu=values["mu"], lam=values["lam"],
                              omega=values["omega"], Tc=values["Tc"])
         raw["nclptc"].pop("omega_factor", None)
-        raw["learning"]["Gamma"] = float(raw["learning"]["Gamma"]) * values["Gamma"]
+        g0 = np.asarray(raw["learning"]["Gamma"], np.float64)
+        g = g0 * np.asarray(values["Gamma"], np.float64)
+        raw["learning"]["Gamma"] = float(g) if g.ndim == 0 else g.tolist()
         return raw
 
 

@@ -48,13 +48,13 @@ def soft_sat(x, r=0.5):
     return jnp.where(a <= 1.0 - r, x, outer)  # x itself near 0: slope 1 at x = 0 (sign(x)|x| has 0 there)
 
 
-def switch_fn(kind: str):
+def switch_fn(kind: str, width: float = 0.5):
     """The stand-in for sgn used in boundary layers (static): 'sat', 'tanh' or 'softsat'
-    (soft_sat, r = 0.5: C^1, the tuner's default gradient surrogate for sat)."""
+    (soft_sat with r = width: C^1, the tuner's gradient surrogate for sat)."""
     if kind == "sat":
         return sat
     if kind == "tanh":
         return jnp.tanh
     if kind == "softsat":
-        return soft_sat
+        return lambda x: soft_sat(x, width)
     raise ValueError(f"switch must be 'sat', 'tanh' or 'softsat', got {kind!r}")

@@ -48,10 +48,11 @@ def exponent(g: NFPTSMGains, zeta):
     return g.lam * z2 / (1.0 + g.mu * z2)
 
 
-def phi(g: NFPTSMGains, zeta, switch: str = "sat"):
-    """phi(zeta), (n,). Finite values and gradients at zeta = 0 (double-where power)."""
+def phi(g: NFPTSMGains, zeta, switch: str = "sat", width: float = 0.5):
+    """phi(zeta), (n,). Finite values and gradients at zeta = 0 (double-where power).
+    switch, width: the static stand-in for sgn (_numerics.switch_fn)."""
     mag = safe_pow_abs(zeta, exponent(g, zeta))
-    return g.omega * g.k / g.Ts * mag * switch_fn(switch)(zeta / g.delta)
+    return g.omega * g.k / g.Ts * mag * switch_fn(switch, width)(zeta / g.delta)
 
 
 class Sliding(NamedTuple):
@@ -65,20 +66,20 @@ class Sliding(NamedTuple):
     tr: _ppf.Transformed
 
 
-def reference_velocity(p: _ppf.PPFParams, g: NFPTSMGains, d_lo, d_hi, ref, t, q, switch="sat"):
+def reference_velocity(p: _ppf.PPFParams, g: NFPTSMGains, d_lo, d_hi, ref, t, q, switch="sat", width=0.5):
     """qd_r(t, q) = qd_d - alpha e - phi(zeta)/beta, (n,); returns (qd_r, Transformed)."""
     q_d, qd_d, _ = references.derivatives(ref, t)
     e = q - q_d
     tr = _ppf.transform(p, d_lo, d_hi, t, e)
-    qd_r = qd_d - tr.alpha * e - phi(g, tr.zeta, switch) / tr.beta
+    qd_r = qd_d - tr.alpha * e - phi(g, tr.zeta, switch, width) / tr.beta
     return qd_r, (tr, e)
 
 
-def sliding(p: _ppf.PPFParams, g: NFPTSMGains, d_lo, d_hi, ref, t, q, qd, switch="sat") -> Sliding:
+def sliding(p: _ppf.PPFParams, g: NFPTSMGains, d_lo, d_hi, ref, t, q, qd, switch="sat", width=0.5) -> Sliding:
     """All sliding quantities at (t, q, qd); qdd_r by one forward-mode jvp."""
 
     def f(tt, qq):
-        return reference_velocity(p, g, d_lo, d_hi, ref, tt, qq, switch)
+        return reference_velocity(p, g, d_lo, d_hi, ref, tt, qq, switch, width)
 
     t = jnp.asarray(t, dtype=q.dtype)
     qd_r, qdd_r, (tr, e) = jax.jvp(f, (t, q), (jnp.ones_like(t), qd), has_aux=True)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -92,6 +93,7 @@ class Metrics(NamedTuple):
     first_nonfinite: jax.Array  # time of the first step with a non-finite q, qd or tau (inf if none)
     last_violation: jax.Array  # time of the last violating step (-inf if none): re-entry after it
     inside_now: jax.Array  # bool: the latest step was inside the bounds (and finite)
+    violation_depth: jax.Array  # integral over time of max(0, -margin) [s]: how far and how long outside
 
 
 class Trajectory(NamedTuple):
@@ -161,6 +163,8 @@ def update_metrics(ppf, m: Metrics, d_lo, d_hi, t, k, q, qd, q_d, tau_app, tau_p
         first_nonfinite=jnp.where(~finite & jnp.isinf(m.first_nonfinite), t, m.first_nonfinite),
         last_violation=jnp.where(bad | ~finite, t, m.last_violation),
         inside_now=~(bad | ~finite),
+        violation_depth=m.violation_depth + dt * jnp.maximum(-jnp.min(jnp.where(jnp.isfinite(tr.margin), tr.margin, 0.0)),
+                                                              0.0),
     )
     return met, tr, tau_safe
 
@@ -170,7 +174,7 @@ def init_metrics(n, dtype) -> Metrics:
     inf = jnp.asarray(jnp.inf, dtype)
     return Metrics(violations=jnp.int32(0), first_violation=inf, min_margin=inf, ise=z, iae=z, effort=z, tau_peak=z,
                    tau_tv=z, ie_time=inf, nonfinite=jnp.int32(0), first_nonfinite=inf, last_violation=-inf,
-                   inside_now=jnp.asarray(True))
+                   inside_now=jnp.asarray(True), violation_depth=jnp.zeros((), dtype))
 
 
 def _step(scn: Scenario, p: RolloutParams, c: _Carry):
@@ -218,10 +222,45 @@ def init_carry(scn: Scenario, p: RolloutParams) -> _Carry:
         delay_buf=jnp.zeros((max(scn.delay, 1), n), dtype), key=p.key, met=met)
 
 
-def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1) -> Trajectory:
+def nested_scan(f, c0, length: int, levels: int = 1, unroll: int = 1):
+    """`jax.lax.scan(f, c0, None, length)` (outputs stacked on a leading (length,) axis),
+    with the memory of reverse-mode differentiation bounded by nested checkpointing.
+
+    levels = 1 is the plain scan: reverse mode stores the residuals of every step,
+    O(length). levels = L > 1 splits the loop into segments of s = ceil(length^((L-1)/L))
+    steps, each a `jax.checkpoint`-ed nested_scan of L - 1 levels: reverse mode stores one
+    carry per segment and recomputes a segment's residuals when its backward pass comes,
+    so memory is O(L length^(1/L)) carries and residuals at the price of about L - 1 more
+    forward passes (the recursive checkpointing of diffrax's RecursiveCheckpointAdjoint,
+    with a fixed depth instead of the binomial schedule). Values and derivatives are those
+    of the plain scan (the same operations in the same order)."""
+    if levels <= 1 or length <= 1:
+        return jax.lax.scan(f, c0, None, length=length, unroll=unroll)
+    inner = max(1, int(math.ceil(length ** ((levels - 1) / levels))))
+    outer, rem = divmod(length, inner)
+
+    # prevent_cse=False: inside a scan, XLA's common-subexpression elimination cannot undo the
+    # rematerialisation (the JAX documentation's recommendation for checkpoints in loops)
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def segment(c, _):
+        return nested_scan(f, c, inner, levels - 1, unroll)
+
+    c, ys = jax.lax.scan(segment, c0, None, length=outer)
+    ys = jax.tree_util.tree_map(lambda y: y.reshape((outer * inner,) + y.shape[2:]), ys)
+    if rem:
+        c, yr = nested_scan(f, c, rem, levels - 1, unroll)
+        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, yr)
+    return c, ys
+
+
+def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1, checkpoint: int = 1) -> Trajectory:
     """Run the closed loop for scn.steps steps. Pure; jit it with `scn` static
     (see :func:`make_rollout`). Recorded arrays have T = steps // record_every samples,
-    the sample of each chunk's first step."""
+    the sample of each chunk's first step.
+
+    checkpoint: the nesting depth of `nested_scan` over the control steps (1: a plain
+    scan). It changes only what reverse-mode differentiation keeps in memory, never a
+    value or a derivative."""
     if scn.steps % scn.record_every:
         raise ValueError("steps must be a multiple of record_every")
     chunks = scn.steps // scn.record_every
@@ -240,17 +279,21 @@ def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1) -> Trajectory:
 
     c0 = init_carry(scn, p)
     if scn.record_every == 1:
-        cT, rec = jax.lax.scan(inner, c0, None, length=scn.steps, unroll=unroll)
+        cT, rec = nested_scan(inner, c0, scn.steps, checkpoint, unroll)
+    elif chunks == 1:  # one sample (the tuner's rollouts): the first step, then the silent rest
+        c1, rec = _step(scn, p, c0)
+        rec = jax.tree_util.tree_map(lambda x: x[None], rec)
+        cT, _ = nested_scan(silent, c1, scn.steps - 1, checkpoint, unroll)
     else:
-        cT, rec = jax.lax.scan(outer, c0, None, length=chunks)
+        cT, rec = nested_scan(outer, c0, chunks, checkpoint)
     return Trajectory(rec, cT.met, getattr(cT.ctrl, "theta_hat", jnp.zeros((0,), p.q0.dtype)))
 
 
 @functools.lru_cache(maxsize=64)
-def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1):
+def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1, checkpoint: int = 1):
     """A jitted rollout for this scenario; batched=True vmaps over a leading axis of
-    every leaf of RolloutParams."""
-    f = functools.partial(rollout, scn, unroll=unroll)
+    every leaf of RolloutParams; checkpoint: see :func:`rollout`."""
+    f = functools.partial(rollout, scn, unroll=unroll, checkpoint=checkpoint)
     if batched:
         f = jax.vmap(f)
     return jax.jit(f)

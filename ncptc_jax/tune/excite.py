@@ -54,7 +54,7 @@ from ncptc_jax.app import build
 from ncptc_jax.app import config as config_mod
 from ncptc_jax.app.io import atomic_write_json, atomic_write_text
 from ncptc_jax.laws import learning, references
-from ncptc_jax.tune.loop import to_toml
+from ncptc_jax.app.io import to_toml
 
 
 class Limits(NamedTuple):

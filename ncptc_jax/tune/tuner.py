@@ -1,55 +1,53 @@
-"""Gradient-based gain tuning through batched rollouts (docs/method.md §13), for NCLPTC and for
-every baseline.
+"""The tuning problem (docs/method.md §13): decision variables, batches, the cost and its
+gradients, for NCLPTC and for every baseline.
 
-Decision variables u (unconstrained: a pytree of scalars, or of (n,) leaves for k, mu, lam,
-omega with TuneSpec.per_joint) map to gains that satisfy the constraints *by construction*
-at every iterate: for NCLPTC the predefined-time constraints iota = lam/(1+mu) > 1 and
-omega >= 1/(k(iota-1)) + e^{lam/2e}/k, through softplus maps written out in
-`controllers/nclptc.py: PredefinedTimeTuning`.
+Decision variables u (a pytree of scalars, or of (n,) leaves for k, mu, lam, omega with
+TuneSpec.per_joint, and an (m,) Gamma with TuneSpec.gamma = 'diagonal') map to gains that
+satisfy the constraints *by construction* at every iterate: for NCLPTC the predefined-time
+constraints iota = lam/(1+mu) > 1 and omega >= 1/(k(iota-1)) + e^{lam/2e}/k
+(`controllers/nclptc.py: PredefinedTimeTuning`), for a baseline positive multipliers of
+its configured gains (`controllers/registry.py: MultiplierTuning`). Every u is a log
+scale: u = 0 is the configured controller's excess over each floor, du a relative change.
 
-Each controller's map is its registry entry's `tuning` (controllers/registry.py: the
-baselines' `MultiplierTuning`, NCLPTC's `PredefinedTimeTuning` in controllers/nclptc.py).
-Baselines: each positive gain g of the table is g_0 exp(u_g), a multiplier of the
-configured value (all joints together), so positivity holds exactly and u = 0 is the
-configured controller; exponents, boundary layers and shape parameters (p, r, delta,
-sigma) are not tuned.
+The cost of one rollout is a weighted sum of streaming metrics (`cost_terms`): tracking
+ISE, effort, total variation of tau, a barrier on the smallest performance-bound margin,
+and, for an identification-aware tune, the mean squared relative error of the estimated
+parameters at the end of the rollout (floored as the metrics floor it) and the depth of
+bound violations over time. The tuning cost is its mean over a batch (`make_cost`).
 
-The cost is the batch mean of weighted streaming metrics of each rollout (ISE, effort,
-total variation of tau, a barrier on the performance-bound margin); torques are limited
-by `controller.tau_max` inside the loop (the tuning table's `tau_max` replaces it). Gradients: forward mode (jax.jacfwd over the few
-decision variables: p rollouts' work, no per-step memory) or reverse mode (jax.grad
-through the scan).
+Gradients (`value_and_grad`): forward mode (jacfwd: its cost grows with the number of
+variables p, no per-step memory) or reverse mode through the scan (a cost independent of
+p; memory bounded by the rollout's nested checkpointing, `sim/rollout.py: nested_scan`).
+`plan_gradient` picks the mode and the checkpoint depth from p, the horizon and the
+residual memory a plain reverse pass would need.
 
 Surrogate gradients (`surrogate`): NCLPTC's boundary-layer switch sat(zeta/delta) has a
-kink at |zeta| = delta that the 1 kHz loop crosses many times, so the cost as a function of
-the gains is a sawtooth at fine scale (measured on Case 1, 0.5 s rollouts, float64: ripple
-about 4e-4 of each rollout's cost, period about 0.03 in u) and the pathwise derivative --
-exact, it matches central differences at h = 1e-5 -- is the slope of one tooth, not of the
-trend: at u0 it was 0.56x the trend slope in u_lam and 0.33x in u_k, and at the iterate
-where the first tuner turned back its sign in u_lam was opposite to the trend's. The tuner
-therefore follows the gradient of the same controller with sat replaced by a smooth switch
-('softsat': C^1, within 1/8 of sat; or 'tanh'), whose ripple is 100x smaller and whose
-pathwise gradient matches the sat cost's trend (softsat: 3.34e-5 vs 3.38e-5 in u_lam,
--2.40e-6 vs -2.65e-6 in u_k), while every reported cost, the iterate selection, the
-held-out check and the black box evaluate the controller as configured (sat).
+kink at |zeta| = delta that the 1 kHz loop crosses many times, so the cost as a function
+of the gains is a sawtooth at fine scale and the exact pathwise derivative is the slope of
+one tooth, not of the trend (`benchmarks/tuning_gradients.py` measures both). The tuner
+follows the gradient of the same controller with sat replaced by a smooth switch
+('softsat', C^1, of half-width `tuning.surrogate_width`), while every cost it compares,
+the held-out check and the black boxes evaluate the controller as configured (sat).
 """
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ncptc_jax.controllers import registry
+from ncptc_jax.laws import learning
 from ncptc_jax.models import plants
 from ncptc_jax.sim import rollout
-from ncptc_jax.controllers import registry
-from ncptc_jax.controllers.nclptc import softplus_inv  # noqa: F401  (re-exported)
 
 
 class TuneSpec(NamedTuple):
+    """Floors of the tuning map and weights of the cost (every number static)."""
+
     k_min: float = 0.1
     mu_min: float = 0.05
     iota_margin_min: float = 1e-3
@@ -59,7 +57,29 @@ class TuneSpec(NamedTuple):
     w_tv: float = 1e-5
     w_barrier: float = 1e-3
     barrier_level: float = 0.05
-    per_joint: bool = False  # NCLPTC: k, mu, lam, omega one per joint (else one shared scalar each)
+    w_param: float = 0.0      # mean over parameters of ((theta_hat_i - theta_i) / s_i)^2 at the end
+    w_violation: float = 0.0  # integral of max(0, -margin) dt [s]
+    per_joint: bool = False   # NCLPTC: k, mu, lam, omega one per joint (else one shared scalar each)
+    gamma: str = "scalar"     # NCLPTC: 'scalar' one Gamma multiplier, 'diagonal' one per parameter
+    caps: tuple = ()          # NCLPTC: ((name, cap of its excess), ...); () = nclptc.CAPS
+
+
+TERMS = ("ise", "effort", "tv", "barrier", "param", "violation")
+TRACKING_TERMS = ("ise", "effort", "tv", "barrier")
+
+
+class Batch(NamedTuple):
+    """A batch of B rollouts and what the identification term compares with.
+
+    params: RolloutParams with a leading (B,) axis;  theta: (B, m) the true parameters of
+    each member's plant (payload-scaled);  theta_scale: (B, m) their floored scale
+    (learning.parameter_scale), the unit of the relative error;  payload: (B,) the payload
+    factor of each member."""
+
+    params: Any
+    theta: jax.Array
+    theta_scale: jax.Array
+    payload: jax.Array
 
 
 def tuning_map(name: str):
@@ -76,7 +96,7 @@ def tunable(name: str) -> tuple:
 
 def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
     """Unconstrained variables reproducing the given gains (joint-averaged scalars for
-    NCLPTC; zeros, i.e. multipliers of 1, for a baseline)."""
+    NCLPTC without per_joint; zeros, i.e. multipliers of 1, for a baseline)."""
     return tuning_map(name).init_u(gains, spec)
 
 
@@ -103,40 +123,73 @@ def as_number(x):
     return float(a) if a.ndim == 0 else a.tolist()
 
 
-def surrogate(scn: rollout.Scenario, kind: str = "softsat") -> rollout.Scenario:
-    """The scenario whose gradients the tuner follows: kind 'softsat' or 'tanh' replaces a
-    controller's switch 'sat' by that smooth switch (same boundary layer delta; see the
-    module docstring); 'none' (or a controller without a sat switch, as the baselines)
-    returns `scn` itself."""
+def gains_dict(u, spec: TuneSpec, name: str) -> dict:
+    """{gain: number or list} of u, for JSON."""
+    return {k: as_number(x) for k, x in constrained(u, spec, name).items()}
+
+
+def surrogate(scn: rollout.Scenario, kind: str = "softsat", width: float = 0.5) -> rollout.Scenario:
+    """The scenario whose gradients the tuner follows: kind 'softsat' (of half-width `width`,
+    _numerics.soft_sat) or 'tanh' replaces a controller's switch 'sat' by that smooth
+    switch (same boundary layer delta; see the module docstring); 'none' (or a controller
+    without a sat switch, as the baselines) returns `scn` itself."""
     if kind not in ("softsat", "tanh", "none"):
         raise ValueError(f"surrogate must be 'softsat', 'tanh' or 'none', got {kind!r}")
     c = scn.controller
     if kind == "none" or getattr(c, "switch", None) != "sat":
         return scn
-    return dataclasses.replace(scn, controller=dataclasses.replace(c, switch=kind))
+    return dataclasses.replace(scn, controller=dataclasses.replace(c, switch=kind, switch_width=float(width)))
 
 
-def rollout_cost(metrics: rollout.Metrics, spec: TuneSpec):
-    """Scalar cost of one rollout from its streaming metrics."""
-    barrier = jax.nn.softplus((spec.barrier_level - metrics.min_margin) / spec.barrier_level * 5.0)
-    return (spec.w_ise * jnp.sum(metrics.ise) + spec.w_effort * jnp.sum(metrics.effort)
-            + spec.w_tv * jnp.sum(metrics.tau_tv) + spec.w_barrier * barrier)
+def cost_terms(met: rollout.Metrics, theta_hat, theta, theta_scale, spec: TuneSpec) -> dict:
+    """The weighted terms of one rollout's cost, each a scalar (TERMS):
+
+    ise, effort, tv: w_ise sum_j int e_j^2, w_effort sum_j int tau_j^2, w_tv sum_j TV(tau_j);
+    barrier: w_barrier softplus(5 (level - min_margin) / level);
+    param: w_param mean_i ((theta_hat_i - theta_i) / s_i)^2 at the end of the rollout
+      (theta_hat (m,), theta (m,) the true parameters, theta_scale (m,) s_i; 0 for a
+      controller that estimates nothing, m = 0);
+    violation: w_violation int max(0, -margin) dt.
+    A weight of 0 gives an exact 0 (no 0 * inf)."""
+    z = jnp.zeros((), met.min_margin.dtype)
+    w = lambda c, x: (c * x) if c else z
+    barrier = jax.nn.softplus((spec.barrier_level - met.min_margin) / spec.barrier_level * 5.0)
+    if theta_hat.shape[-1] and spec.w_param:
+        # the arm's parameters only (bias terms appended by learning.bias_terms have no true value)
+        rel = (theta_hat[: theta.shape[-1]] - theta) / theta_scale
+        param = jnp.mean(jnp.where(jnp.isfinite(rel), rel, 1e6) ** 2)
+    else:
+        param = z
+    return {"ise": w(spec.w_ise, jnp.sum(met.ise)), "effort": w(spec.w_effort, jnp.sum(met.effort)),
+            "tv": w(spec.w_tv, jnp.sum(met.tau_tv)), "barrier": w(spec.w_barrier, barrier),
+            "param": w(spec.w_param, param), "violation": w(spec.w_violation, met.violation_depth)}
 
 
-def make_cost(scn, batch_params, spec: TuneSpec, name: str = "nclptc"):
-    """cost(u) = mean over the batch (vmapped rollouts) of rollout_cost."""
-    roll = jax.vmap(lambda p: rollout.rollout(scn, p).metrics)
+def rollout_cost(terms: dict):
+    """The cost of one rollout: the sum of its terms (cost_terms)."""
+    return sum(terms[k] for k in TERMS)
+
+
+def make_cost(scn, batch: Batch, spec: TuneSpec, name: str = "nclptc", checkpoint: int = 1):
+    """cost(u) -> (mean over the batch of rollout_cost, (terms {name: (B,)}, Metrics (B,))).
+
+    The rollouts are vmapped over the batch; checkpoint: the rollout's nested-scan depth
+    (memory of reverse mode only; values unchanged)."""
+    roll = jax.vmap(lambda p: rollout.rollout(scn, p, checkpoint=checkpoint))
 
     def cost(u):
-        p = batch_params._replace(gains=jax.vmap(lambda g: apply(g, u, spec, name))(batch_params.gains))
-        met = roll(p)
-        return jnp.mean(jax.vmap(lambda m: rollout_cost(m, spec))(met)), met
+        gains = jax.vmap(lambda g: apply(g, u, spec, name))(batch.params.gains)
+        tr = roll(batch.params._replace(gains=gains))
+        terms = jax.vmap(lambda m, th, t, s: cost_terms(m, th, t, s, spec))(tr.metrics, tr.theta_hat_final,
+                                                                          batch.theta, batch.theta_scale)
+        return jnp.mean(rollout_cost(terms)), (terms, tr.metrics)
 
     return cost
 
 
 def value_and_grad(cost, mode: str):
-    """(value, aux, grad) with forward ('forward', jacfwd) or reverse ('reverse') mode."""
+    """(value, aux, grad) of cost(u) -> (value, aux), forward ('forward', jacfwd) or
+    reverse ('reverse') mode."""
     if mode == "reverse":
         vg = jax.value_and_grad(cost, has_aux=True)
 
@@ -145,7 +198,7 @@ def value_and_grad(cost, mode: str):
             return v, aux, g
         return f
     if mode != "forward":
-        raise ValueError("grad mode must be 'forward' or 'reverse'")
+        raise ValueError(f"grad mode must be 'forward' or 'reverse', got {mode!r}")
 
     def inner(uu):
         v, aux = cost(uu)
@@ -157,10 +210,84 @@ def value_and_grad(cost, mode: str):
     return fwd
 
 
-def make_batch(params, n: int, key, e0_spread: float, payload_spread: float, q_d0):
-    """A batch of n RolloutParams: initial errors scaled by U(1 - s, 1) and payload
-    (plant parameters, `plants.scale_payload`: theta or the MJX model's masses) scaled by
-    U(1 - p, 1 + p)."""
+# Cost models of one gradient, in forward rollouts of the same batch: forward mode carries
+# p tangents beside the primal, reverse mode a fixed multiple plus about one more forward
+# pass per checkpoint level. The coefficients are rough CPU figures from
+# benchmarks/gradient_cost.py; they only choose between the modes (grad_mode = 'auto').
+FORWARD_PER_VARIABLE = 0.4
+REVERSE_BASE = 3.5
+REMAT_PER_LEVEL = 1.0
+MAX_LEVELS = 4
+
+
+class GradientPlan(NamedTuple):
+    """How gradients are taken: mode 'forward' | 'reverse'; levels: the rollout's nested
+    checkpointing depth (reverse mode); residual_mb: the estimated memory of the reverse
+    pass's residuals at that depth [MiB] (None for forward mode); why: one line."""
+
+    mode: str
+    levels: int
+    residual_mb: float | None
+    why: str
+
+
+def step_residual_bytes(scn: rollout.Scenario, params) -> int:
+    """Bytes of the residuals reverse mode keeps for one control step of one rollout (the
+    linearisation of rollout._step at its initial carry, shapes only: nothing is run), and
+    of its carry."""
+    c0 = jax.eval_shape(lambda p: rollout.init_carry(scn, p), params)
+    step = lambda p, c: rollout._step(scn, p, c)[0]
+
+    def res(p):
+        c = rollout.init_carry(scn, p)
+        return jax.vjp(lambda cc: step(p, cc), c)[1]
+
+    leaves = jax.tree_util.tree_leaves(jax.eval_shape(res, params))
+    carry = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(c0))
+    return sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in leaves), carry
+
+
+def plan_gradient(scn: rollout.Scenario, params, batch: int, p: int, mode: str = "auto", levels="auto",
+                  memory_mb: float = 2048.0) -> GradientPlan:
+    """Forward or reverse mode and the checkpoint depth for gradients of a cost over
+    `batch` rollouts of `scn` (params: one member's RolloutParams) in p variables.
+
+    levels 'auto': the smallest depth L <= 4 whose residual memory, about
+    B (L T^(1/L)) (residual + carry bytes per step), fits `memory_mb`; mode 'auto':
+    reverse where its cost model (REVERSE_BASE + REMAT_PER_LEVEL (L - 1) forward
+    rollouts) is below forward mode's (1 + FORWARD_PER_VARIABLE p), else forward."""
+    if mode not in ("auto", "forward", "reverse"):
+        raise ValueError(f"grad mode must be 'auto', 'forward' or 'reverse', got {mode!r}")
+    per, carry = step_residual_bytes(scn, params)
+    T = scn.steps
+
+    def mb(L):
+        held = T if L == 1 else L * math.ceil(T ** (1.0 / L))
+        return batch * held * (per + (carry if L > 1 else 0)) / 2**20
+
+    if levels == "auto":
+        L = next((L for L in range(1, MAX_LEVELS + 1) if mb(L) <= memory_mb), MAX_LEVELS)
+    else:
+        L = int(levels)
+    rev = REVERSE_BASE + REMAT_PER_LEVEL * (L - 1)
+    fwd = 1.0 + FORWARD_PER_VARIABLE * p
+    if mode == "auto":
+        mode = "reverse" if rev < fwd else "forward"
+        why = (f"auto: p = {p} variables, forward ~{fwd:.1f} vs reverse ~{rev:.1f} rollouts per gradient "
+               f"(checkpoint depth {L}, residuals ~{mb(L):.0f} MiB)")
+    else:
+        why = f"grad_mode = {mode!r}"
+    if mode == "forward":
+        return GradientPlan("forward", 1, None, why)
+    return GradientPlan("reverse", L, mb(L), why)
+
+
+def make_batch(params, n: int, key, e0_spread: float, payload_spread: float, q_d0, theta) -> Batch:
+    """A batch of n rollouts: initial errors scaled by U(1 - s, 1) and payload (plant
+    parameters, `plants.scale_payload`: theta or the MJX model's masses) scaled by
+    U(1 - p, 1 + p). theta: (m,) the nominal plant's true parameters; every member's are
+    payload x theta (each inertial and friction parameter is linear in the scaled masses,
+    inertias and damping)."""
     k1, k2 = jax.random.split(key)
     e0 = params.q0 - q_d0
     sc = jax.random.uniform(k1, (n, 1), minval=1.0 - e0_spread, maxval=1.0, dtype=params.q0.dtype)
@@ -168,5 +295,8 @@ def make_batch(params, n: int, key, e0_spread: float, payload_spread: float, q_d
                              dtype=params.q0.dtype)
     b = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + jnp.shape(x)), params)
     scale = jax.vmap(plants.scale_payload, in_axes=(None, 0))  # theta (closed form) or mjx.Model masses
-    return b._replace(q0=q_d0[None] + sc * e0[None], plant_params=scale(params.plant_params, pay[:, 0]),
-                      plant_params_after=scale(params.plant_params_after, pay[:, 0]))
+    bp = b._replace(q0=q_d0[None] + sc * e0[None], plant_params=scale(params.plant_params, pay[:, 0]),
+                    plant_params_after=scale(params.plant_params_after, pay[:, 0]))
+    th = np.asarray(pay, np.float64) * np.asarray(theta, np.float64)[None]
+    dt = params.q0.dtype
+    return Batch(bp, jnp.asarray(th, dt), jnp.asarray(learning.parameter_scale(th), dt), pay[:, 0])
