@@ -34,11 +34,11 @@ __all__ = [
     "ArmModel", "ConfigError", "FTSMC", "FTSMPPC", "GCLFTC", "NCLPTC", "NCLPTCGains", "RolloutParams",
     "Scenario", "SlotineLi", "TwoLinkArm", "arm_from_mjcf", "batch_params", "build", "compare",
     "controller_names", "load_config", "make_rollout", "markdown_table", "omega_bound", "register_controller",
-    "run_metrics", "shard_batch", "shipped_config", "shipped_names", "simulate", "tune",
+    "run_metrics", "shard_batch", "shipped_config", "shipped_names", "simulate", "tune_gains",
 ]
 
 
-def tune(cfg, out=None, resume: bool = False, budget: float | None = None, progress=None) -> dict:
+def tune_gains(cfg, out=None, resume: bool = False, budget: float | None = None, progress=None) -> dict:
     """`ncptc tune` as a function: tune controller.name's gains with every method of the
     config's [tuning] table (tune.loop.run_tuning). With a folder `out`, the run is
     checkpointed into out/checkpoint.json (resume=True continues it) and tuning.json,

@@ -94,18 +94,23 @@ def test_the_repository_stands_alone():
     # repository; the pattern is assembled so that this file does not itself name it
     folder = "sha" + "red"
     pat = re.compile(r"\.\./" + folder + "|" + folder + r"/(paper|spec)|" + "spec" + " §")
-    bad = []
+    bad, scanned = [], set()
     for path in ROOT.rglob("*"):
-        if any(p in {".git", ".venv", "__pycache__", ".pytest_cache"} or p.endswith(".egg-info") for p in path.parts):
+        if any(p in {".git", ".venv", "__pycache__", ".pytest_cache", "site"} or p.endswith(".egg-info")
+               for p in path.relative_to(ROOT).parts):
             continue
-        if path.is_file() and path.suffix in {".py", ".md", ".toml", ".ipynb", ".sh", ".txt", ""} and path.stat().st_size < 2_000_000:
+        if path.is_file() and path.suffix in {".py", ".md", ".toml", ".ipynb", ".sh", ".txt", ".yml", ".yaml", ""} \
+                and path.stat().st_size < 2_000_000:
             try:
                 text = path.read_text()
             except UnicodeDecodeError:
                 continue
             if path.name == "test_layout.py":
                 continue
+            scanned.add(path.relative_to(ROOT).as_posix())
             for i, line in enumerate(text.splitlines(), 1):
                 if pat.search(line):
                     bad.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()[:100]}")
     assert not bad, "\n".join(bad)
+    # the documentation is scanned too: its pages, the results pages, the generator and mkdocs.yml
+    assert {"mkdocs.yml", "docs/method.md", "docs/results/index.md", "docs/gen_results.py"} <= scanned

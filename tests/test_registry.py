@@ -1,5 +1,6 @@
-"""The controller registry: the README's worked example of adding a controller, executed
-as written, and the registry's guarantees (every shipped controller owns its table)."""
+"""The controller registry: the developer guide's worked example of adding a controller
+(docs/developer.md), executed as written, and the registry's guarantees (every shipped
+controller owns its table)."""
 import pathlib
 import re
 
@@ -16,20 +17,20 @@ from ncptc_jax.tune import loop, tuner
 
 from helpers import raw_config, short_config
 
-README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+GUIDE = pathlib.Path(__file__).resolve().parents[1] / "docs" / "developer.md"
 
 
 def _example_source():
-    text = README.read_text()
+    text = GUIDE.read_text()
     m = re.search(r"<!-- example: add-controller -->\n```python\n(.*?)```", text, re.S)
-    assert m, "README lost its add-controller example"
+    assert m, "docs/developer.md lost its add-controller example"
     return m.group(1)
 
 
 @pytest.fixture
 def pd_gravity():
     ns = {}
-    exec(compile(_example_source(), "README.md:add-controller", "exec"), ns)
+    exec(compile(_example_source(), "docs/developer.md:add-controller", "exec"), ns)
     yield ns
     registry.unregister("pd_gravity")
 
