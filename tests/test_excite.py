@@ -136,6 +136,10 @@ def test_excite_command_writes_a_config_that_runs(tmp_path):
     cfg = config.load(tmp_path / "ex" / "excited.toml")
     assert cfg["reference"]["kind"] == "fourier"
     np.testing.assert_allclose(cfg["reference"]["a"], rep["a"])
+    # sigma: half the level reached along the optimised reference, 2 significant figures
+    assert rep["sigma"]["value"] == excite.round_sig(excite.SIGMA_FRACTION * rep["after"]["level"])
+    assert cfg["learning"]["sigma"] == rep["sigma"]["value"] and rep["sigma"]["source"].startswith("0.5 x")
+    assert rep["warnings"] == [] and 0 < cfg["learning"]["sigma"] < rep["after"]["level"]
     b = build.build(cfg)
     q_d0 = np.asarray(references.derivatives(b.params.ref, jnp.asarray(0.0))[0])
     np.testing.assert_allclose(np.asarray(b.params.q0) - q_d0, cfg["initial"]["e0"], atol=1e-6)
@@ -206,3 +210,36 @@ def test_shipped_two_link_excitation_run_identifies_every_parameter_by_Tf(tmp_pa
     assert m["ie_time"] is not None and m["ie_time"] <= cfg["learning"]["T_e"]
     assert m["param_time_5pct_all"] is not None and m["param_time_5pct_all"] <= m["Tf_bound"]
     assert m["param_error_worst_final"] < 0.05
+
+
+def test_excite_sigma_flag_warns_when_above_the_level_reached(tmp_path, capsys):
+    """--sigma X is written as given; above the level reached a `warning:` line says IE will
+    not be declared, and excitation.json records it. A non-positive X is refused before
+    anything is built."""
+    src = tmp_path / "src.toml"
+    raw = config.apply_overrides(config.read_raw(ROOT / "configs" / "case2_tracking.toml"),
+                                 {**SRC, "excite.iters": 2})
+    from ncptc_jax.app.io import to_toml
+
+    src.write_text(to_toml(raw))
+    assert main(["excite", str(src), "--out", str(tmp_path / "bad"), "--sigma", "-1"]) == 2
+    assert capsys.readouterr().err.strip().startswith("config error: --sigma: ")
+    assert not (tmp_path / "bad").exists()
+    assert main(["excite", str(src), "--out", str(tmp_path / "ex"), "--no-progress", "--sigma", "0.5"]) == 0
+    err = capsys.readouterr().err
+    rep = json.loads((tmp_path / "ex" / "excitation.json").read_text())
+    assert rep["sigma"] == {"value": 0.5, "source": "--sigma", "level": rep["after"]["level"]}
+    assert len(rep["warnings"]) == 1 and "above the excitation level" in rep["warnings"][0]
+    assert f"warning: {rep['warnings'][0]}" in err
+    assert config.load(tmp_path / "ex" / "excited.toml")["learning"]["sigma"] == 0.5
+    assert "# warning: learning.sigma: --sigma 0.5 is above" in (tmp_path / "ex" / "excited.toml").read_text()
+
+
+def test_choose_sigma_rules():
+    cfg = _cfg()
+    s, w = excite.choose_sigma(cfg, 4.31e-5)
+    assert s["value"] == 2.2e-5 and w == []
+    s, w = excite.choose_sigma(cfg, 0.0)  # nothing reached: the config's own sigma, and a warning
+    assert s["value"] == cfg["learning"]["sigma"] and "no excitation" in w[0]
+    s, w = excite.choose_sigma(cfg, 1e-3, sigma=5e-4)
+    assert s["value"] == 5e-4 and w == []

@@ -1,4 +1,4 @@
-"""The wheel: only `ncptc_jax` as a top-level package, with the shipped MJCF models and
+"""The wheel: only `ncptc_jax` as a top-level package, with the shipped MJCF and URDF models and
 configs inside it, so that an installed `ncptc` needs no checkout."""
 import shutil
 import subprocess
@@ -26,6 +26,7 @@ def test_wheel_installs_only_ncptc_jax_with_its_data(tmp_path):
     shipped = sorted(p.relative_to(ROOT / "configs").as_posix() for p in (ROOT / "configs").rglob("*.toml"))
     assert shipped and all(f"ncptc_jax/shipped_configs/{s}" in names for s in shipped)
     assert all(f"ncptc_jax/models/{m}.xml" in names for m in ("two_link", "vp6242", "panda"))
+    assert "ncptc_jax/models/three_link.urdf" in names  # the URDF example (`ncptc init three_link`)
     (top_level,) = [n for n in names if n.endswith("top_level.txt")] or [None]
     if top_level:
         assert zipfile.ZipFile(whl).read(top_level).decode().split() == ["ncptc_jax"]

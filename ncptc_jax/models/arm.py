@@ -1,5 +1,9 @@
-"""Any serial (or tree) arm of hinge and slide joints from MJCF, with its regressor derived
-automatically and exactly.
+"""Any serial (or tree) arm of hinge and slide joints from MJCF or URDF, with its regressor
+derived automatically and exactly. URDF goes through MuJoCo's URDF compiler after the checks
+and rewrites of models/urdf.py (fixed base, revolute / continuous / prismatic joints, fixed
+joints fused, absent collision meshes dropped with a warning); `check_supported` refuses,
+naming the element, what the library's model leaves out (free or ball joints, joint springs,
+equality constraints, ...).
 
 Parameters: per body the 10 standard inertial parameters pi_b = [m, m c (3), I_o (6: xx,
 xy, xz, yy, yz, zz)] in the body frame about the body origin, then per degree of freedom
@@ -40,9 +44,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from ncptc_jax.models import spatial
+from ncptc_jax.models import spatial, urdf
 
-MODELS = Path(__file__).resolve().parent  # the shipped MJCF files sit beside this module
+MODELS = Path(__file__).resolve().parent  # the shipped MJCF and URDF files sit beside this module
 
 
 def _quat_to_mat(q):
@@ -72,7 +76,7 @@ class MJCFArm:
     parameters. Implements the arm protocol: n, m, regressor(q, qd, v, a), mass_matrix,
     bias (over the *base* parameters) and full_regressor over all parameters."""
 
-    xml: str
+    xml: str  # the model text MuJoCo compiles: MJCF, or the URDF as models/urdf.py prepared it
     name: str
     n: int
     parent: tuple  # per body (1..nbody-1) its parent body index (0 = world)
@@ -246,17 +250,95 @@ class MJCFArm:
         return spatial.bias(self.tree, self._expand(theta_base), q, qd)
 
 
-def _model_from(source):
+def _shipped_models():
+    return sorted({p.stem for p in MODELS.glob("*.xml")} | {p.stem for p in MODELS.glob("*.urdf")})
+
+
+def model_path(source) -> Path | None:
+    """The file a model source names: a path as given, or a shipped model's file for a name
+    without suffix (`MODELS/<name>.xml`, else `MODELS/<name>.urdf`); None for inline XML.
+    FileNotFoundError (listing the shipped models) where there is no such file."""
     s = str(source)
     if s.lstrip().startswith("<"):
-        return mujoco.MjModel.from_xml_string(s), s, "inline"
+        return None
     path = Path(s)
     if not path.suffix:
+        for ext in (".xml", ".urdf"):
+            if (MODELS / f"{s}{ext}").is_file():
+                return MODELS / f"{s}{ext}"
         path = MODELS / f"{s}.xml"
-    if not path.exists():
-        shipped = sorted(p.stem for p in MODELS.glob("*.xml"))
-        raise FileNotFoundError(f"no MJCF model {s!r}; shipped models: {shipped} (or give a path)")
-    return mujoco.MjModel.from_xml_path(str(path)), path.read_text(), path.stem
+    if not path.is_file():
+        raise FileNotFoundError(f"no MJCF or URDF model {s!r}; shipped models: {_shipped_models()} (or give a path)")
+    return path
+
+
+def _compile(text, path):
+    """MjModel of MJCF or URDF text (the file itself for MJCF, so that its includes and
+    assets resolve beside it); MuJoCo's message as a ModelError."""
+    try:
+        if path is not None and not urdf.is_urdf_text(text):
+            return mujoco.MjModel.from_xml_path(str(path))
+        return mujoco.MjModel.from_xml_string(text)
+    except ValueError as exc:
+        msg = " ".join(str(exc).split())
+        raise urdf.ModelError("MuJoCo", f"could not compile the model: {msg}") from None
+
+
+def _name(m, kind, i, fallback):
+    return mujoco.mj_id2name(m, kind, i) or f"{fallback}{i}"
+
+
+def check_supported(m: mujoco.MjModel) -> None:
+    """ModelError, naming the element, for what the library's model of the arm leaves out:
+    free or ball joints (a floating base), more than one joint per body, equality
+    constraints (closed chains, coupled joints), joint springs, gravity compensation, fluid
+    forces, or no joints at all. (Joint limits, contacts and actuators are switched off in
+    the plants, models/mjcf.py; the controllers' torques are applied directly.)"""
+    if m.nv == 0:
+        raise urdf.ModelError("<model>", "no movable joints")
+    J = mujoco.mjtObj.mjOBJ_JOINT
+    for j in range(m.njnt):
+        t = int(m.jnt_type[j])
+        el = f"joint '{_name(m, J, j, 'joint')}'"
+        if t == mujoco.mjtJoint.mjJNT_FREE:
+            raise urdf.ModelError(el, "a free joint (floating base) is out of scope: the library needs a fixed base "
+                                  "and hinge or slide joints")
+        if t == mujoco.mjtJoint.mjJNT_BALL:
+            raise urdf.ModelError(el, "a ball joint is not supported: hinge and slide joints only")
+        if m.jnt_stiffness[j] != 0:
+            raise urdf.ModelError(el, f"stiffness {m.jnt_stiffness[j]:g}: joint springs are not in the library's "
+                                  "model (H, C, viscous damping, gravity)")
+    for b in range(1, m.nbody):
+        if int(m.body_jntnum[b]) > 1:
+            raise urdf.ModelError(f"body '{_name(m, mujoco.mjtObj.mjOBJ_BODY, b, 'body')}'",
+                                  f"has {int(m.body_jntnum[b])} joints; one joint per body is supported")
+        if hasattr(m, "body_gravcomp") and m.body_gravcomp[b] != 0:
+            raise urdf.ModelError(f"body '{_name(m, mujoco.mjtObj.mjOBJ_BODY, b, 'body')}'",
+                                  "gravcomp: gravity compensation is not in the library's model")
+    if m.neq:
+        raise urdf.ModelError(f"equality '{_name(m, mujoco.mjtObj.mjOBJ_EQUALITY, 0, 'equality')}'",
+                              "equality constraints (closed chains, coupled joints) are out of scope: the plants "
+                              "run without constraints and the library takes kinematic trees")
+    if m.opt.density > 0 or m.opt.viscosity > 0:
+        raise urdf.ModelError("option", "fluid forces (density, viscosity) are not in the library's model")
+
+
+def _model_from(source):
+    """(MjModel, text, name) of a model source: a shipped name, an MJCF or URDF path, or
+    inline MJCF / URDF text. URDF goes through `urdf.prepare` (checked, absent collision
+    meshes dropped with a warning, fixed joints fused) and `text` is the prepared URDF, which
+    compiles from any working directory. ModelError (naming the element) for what is out of
+    scope (`check_supported`); FileNotFoundError for a missing file."""
+    path = model_path(source)
+    text = str(source) if path is None else path.read_text()
+    name = "inline" if path is None else path.stem
+    if urdf.is_urdf_text(text):
+        text, _ = urdf.prepare(text, Path.cwd() if path is None else path.resolve().parent)
+        m = _compile(text, None)
+    else:
+        m = _compile(text, path)
+    check_supported(m)
+    return m, text, name
 
 
 def inertial_params(m: mujoco.MjModel) -> np.ndarray:
@@ -321,8 +403,9 @@ def base_parameters(full_regressor, m_full, n, rng, samples=60, rtol=1e-8):
 
 @functools.lru_cache(maxsize=16)
 def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
-    """Build an MJCFArm from a shipped model name ('vp6242', 'panda', 'two_link'), a path
-    or an XML string. Hinge and slide joints; at most one joint per body."""
+    """Build an MJCFArm from a shipped model name ('vp6242', 'panda', 'two_link',
+    'three_link'), an MJCF or URDF path, or an MJCF or URDF string. Hinge and slide joints;
+    at most one joint per body (ModelError, naming the element, otherwise)."""
     m, xml, name = _model_from(source)
     parent, jdof, jtype, jaxis, jpos, bpos, brot = [], [], [], [], [], [], []
     for b in range(1, m.nbody):
@@ -434,7 +517,7 @@ class ArmModel:
 
 
 def arm_from_mjcf(source, rtol: float = 1e-8) -> ArmModel:
-    """The arm of an MJCF model: a shipped name ('two_link', 'vp6242', 'panda'), a path or an
-    XML string. Hinge and slide joints, one per body; base parameters by column-pivoted QR
-    at relative tolerance `rtol` (see base_parameters)."""
+    """The arm of an MJCF or URDF model: a shipped name ('two_link', 'vp6242', 'panda',
+    'three_link'), a path or an XML string. Hinge and slide joints, one per body; base
+    parameters by column-pivoted QR at relative tolerance `rtol` (see base_parameters)."""
     return ArmModel(load_arm(source, rtol))

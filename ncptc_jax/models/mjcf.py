@@ -1,8 +1,9 @@
 """MuJoCo MJX as the plant.
 
 `mjx_plant(arm, cfg, phys, dtype)` builds an MJX model of the configured arm (for the
-2-link arm, the MJCF twin of the closed form, `two_link.mjcf`), with the control period as
-its timestep and RK4 as integrator, contacts and constraints disabled (MJX's constraint
+2-link arm, the MJCF twin of the closed form, `two_link.mjcf`; an MJCF or URDF arm from
+its text), with the control period as its timestep and RK4 as integrator, contacts,
+constraints and the model's own actuators disabled (MJX's constraint
 solver is not reverse-differentiable once a model has constraint rows), `impl='jax'`;
 stepped by the library's RK4 around `mjx.forward` (`plant.mjx_rk4 = "scan"`, plants.rk4_scan)
 or by `mjx.step` (`"mjx"`).
@@ -20,8 +21,11 @@ def mj_model_for(cfg, phys, arm=None) -> mujoco.MjModel:
     if cfg["arm"]["kind"] == "two_link":
         m = mujoco.MjModel.from_xml_string(two_link.mjcf(phys))
     else:
-        m = mujoco.MjModel.from_xml_string(arm.xml)
-        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+        m = mujoco.MjModel.from_xml_string(arm.xml)  # MJCF, or the prepared URDF (models/urdf.py)
+        # the controllers' torques enter as qfrc_applied; the model's own actuators are off
+        # (a position servo of a robot description would pull its joint towards ctrl = 0)
+        m.opt.disableflags |= (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+                               | mujoco.mjtDisableBit.mjDSBL_ACTUATION)
     m.opt.timestep = cfg["run"]["dt"]
     m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     return m

@@ -35,6 +35,16 @@ starting one included, is inside the limits. The final reference is checked agai
 8 times finer.
 
 The computation runs in float64 (`jax.enable_x64`), whatever the run's dtype.
+
+sigma. The written config's `learning.sigma` is SIGMA_FRACTION (0.5) of the level reached
+along the optimised reference (`after.level` of excitation.json: the quantity the IE test
+compares with sigma, `learning.lambda_min_normalised` with the trace normalisation, here
+along q_d), rounded to two significant figures: the closed loop follows q_d within the
+performance bounds, and the factor 2 leaves room for the level along the tracked q being
+lower than along q_d (the shipped configs were chosen by hand at 1/7 to 1/2 of it and
+declared IE before T_e). `--sigma X` takes X instead; a warning (printed and recorded in
+excitation.json `warnings`) says when X is above the level reached, since IE would then
+never be declared (`ie_time` null).
 """
 from __future__ import annotations
 
@@ -334,7 +344,8 @@ def optimise(cfg, iters: int | None = None, progress: bool = True, history: bool
         a, b = project(a, b)
         u = (a / unit, b / unit)
         state = opt.init(u)
-        before = reference_level(pb, build.make_reference(cfg, jnp.float64))
+        # one compiled call (op by op, the vmapped regressor dispatches hundreds of executables)
+        before = jax.jit(lambda r: reference_level(pb, r))(build.make_reference(cfg, jnp.float64))
         levels, kept, best, start_aux = [], [], None, None
         bar = tqdm(range(iters + 1), desc="excite", disable=not progress)
         for it in bar:
@@ -378,11 +389,68 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
+SIGMA_FRACTION = 0.5  # learning.sigma = this x the level reached along the optimised reference
+
+
+def round_sig(x: float, digits: int = 2) -> float:
+    """x rounded to `digits` significant figures (0 stays 0)."""
+    x = float(x)
+    if x == 0 or not math.isfinite(x):
+        return x
+    return float(f"{x:.{digits - 1}e}")
+
+
+def check_sigma(sigma):
+    """--sigma: None, or a finite number > 0 (ConfigError naming the flag)."""
+    if sigma is not None and not (math.isfinite(sigma) and sigma > 0):
+        raise config_mod.ConfigError("--sigma", f"{sigma!r}: must be a finite number > 0")
+    return sigma
+
+
+def choose_sigma(cfg, level: float, sigma=None) -> tuple[dict, list[str]]:
+    """({value, source, level}, warnings): learning.sigma for the written config. Given
+    `sigma` (--sigma), that value, with a warning when it is above `level`; otherwise
+    SIGMA_FRACTION x level to two significant figures, or the config's own sigma (with a
+    warning) where the reference reaches no excitation at all (level 0)."""
+    warns = []
+    if sigma is not None:
+        out = {"value": float(sigma), "source": "--sigma", "level": level}
+        if sigma > level:
+            warns.append(f"learning.sigma: --sigma {sigma:g} is above the excitation level the optimised reference "
+                         f"reaches ({level:.3g}): interval excitation will not be declared (ie_time null); "
+                         f"choose sigma <= {level:.3g} (the default is {SIGMA_FRACTION:g} x that)")
+        return out, warns
+    if not level > 0:
+        old = cfg["learning"]["sigma"]
+        warns.append(f"learning.sigma: the optimised reference reaches no excitation (level {level:.3g}), so sigma "
+                     f"stays at the config's {old:g} and interval excitation will not be declared; more harmonics, "
+                     "iterations or wider limits may help")
+        return {"value": old, "source": "the config (no excitation reached)", "level": level}, warns
+    value = round_sig(SIGMA_FRACTION * level)
+    return {"value": value, "source": f"{SIGMA_FRACTION:g} x the level reached along the optimised reference",
+            "level": level}, warns
+
+
+def torque_warnings(cfg, res) -> list[str]:
+    """A warning per joint whose peak torque along the optimised reference (inverse
+    dynamics, true model) exceeds a finite controller.tau_max (the controller would clip)."""
+    tau_max = np.broadcast_to(np.asarray(cfg["controller"]["tau_max"], np.float64), (cfg["n"],))
+    out = []
+    for i, (peak, lim) in enumerate(zip(res["tau_peak"], tau_max)):
+        if math.isfinite(lim) and peak > lim:
+            out.append(f"controller.tau_max[{i}]: the optimised reference needs {peak:.3g} (inverse dynamics, true "
+                       f"model) against the limit {lim:g}; the torque will be clipped (lower excite.qd_max / qdd_max)")
+    return out
+
+
 def excited_raw(cfg, res) -> dict:
-    """The config's parsed TOML with its reference replaced by the optimised Fourier one."""
+    """The config's parsed TOML with its reference replaced by the optimised Fourier one,
+    and learning.sigma by res["sigma"]["value"] where the result carries it (`choose_sigma`)."""
     raw = copy.deepcopy(cfg["_raw"])
     raw["reference"] = {"kind": "fourier", "offset": res["offset"], "a": res["a"], "b": res["b"],
                         "base_freq": res["base_freq"]}
+    if "sigma" in res and isinstance(raw.get("learning"), dict):
+        raw["learning"]["sigma"] = res["sigma"]["value"]
     return raw
 
 
@@ -395,7 +463,12 @@ def write(cfg, res, out: Path, name: str = "excited.toml") -> Path:
     config_mod.validate(raw)  # the written config is loadable as it stands
     head = (f"# written by `ncptc excite` from {cfg.get('_path', '?')}: reference optimised for interval excitation\n"
             f"# excitation level (lambda_min / mean eigenvalue of D Theta D over the window {res['window']} s): "
-            f"{res['before']['level']:.3g} before, {res['after']['level']:.3g} after\n\n")
+            f"{res['before']['level']:.3g} before, {res['after']['level']:.3g} after\n")
+    if "sigma" in res:
+        head += f"# learning.sigma = {res['sigma']['value']:g}: {res['sigma']['source']}\n"
+    for w in res.get("warnings", []):
+        head += f"# warning: {w}\n"
+    head += "\n"
     path = out / name
     atomic_write_text(path, head + to_toml(raw))
     atomic_write_json(out / "excitation.json", res)
@@ -403,11 +476,19 @@ def write(cfg, res, out: Path, name: str = "excited.toml") -> Path:
 
 
 def main(args):
+    import sys
+
+    sigma = check_sigma(getattr(args, "sigma", None))  # before anything is built
     cfg = config_mod.load(args.config)
     res = optimise(cfg, iters=args.iters, progress=not args.no_progress)
+    res["sigma"], warns = choose_sigma(cfg, res["after"]["level"], sigma)
+    res["warnings"] = warns + torque_warnings(cfg, res)
+    for w in res["warnings"]:
+        print(f"warning: {w}", file=sys.stderr)
     path = write(cfg, res, Path(args.out))
     print(f"excitation level {res['before']['level']:.3g} (configured reference) -> {res['after']['level']:.3g} "
           f"(cond {res['before']['cond'] or float('inf'):.3g} -> {res['after']['cond'] or float('inf'):.3g}); "
+          f"learning.sigma = {res['sigma']['value']:g} ({res['sigma']['source']}); "
           f"limits kept: {res['check']['kept']}; wrote {path} and {Path(args.out) / 'excitation.json'} "
           f"({res['seconds']:.1f} s)")
     return 0
