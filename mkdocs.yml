@@ -65,6 +65,7 @@ nav:
   - Tuning: tuning.md
   - Identification: identification.md
   - Robustness: robustness.md
+  - Monte Carlo sweeps: sweeps.md
   - Performance: performance.md
   - Developer guide: developer.md
   - API reference: api.md

@@ -1,4 +1,4 @@
-"""Command line: `ncptc run | compare | validate | realtime | tune | excite | bench`.
+"""Command line: `ncptc run | compare | validate | realtime | tune | excite | init | sweep | bench`.
 
 Config errors print one line `config error: FIELD: message` and exit with code 2 before
 anything is compiled (an unknown --controller / --controllers name included); config
@@ -74,8 +74,15 @@ def cmd_run(args):
     out = Path(args.out)
     name = args.controller or cfg["controller"]["name"]
     warnings = _warn(cfg, [name])
-    b, traj, wall = api.simulate(cfg, name)
+    if args.from_sweep is not None:  # rollout --row of a sweep, alone (its metrics are the row's)
+        from ncptc_jax.app.sweep import replay
+
+        b, traj, wall = replay(cfg, name, args.from_sweep, args.row)
+    else:
+        b, traj, wall = api.simulate(cfg, name)
     met = api.run_metrics(cfg, b, traj)
+    if args.from_sweep is not None:
+        met["from_sweep"] = {"dir": str(args.from_sweep), "row": args.row}
     met["controller"] = name
     met["wall_time_s"] = wall
     met["warnings"] = warnings
@@ -278,10 +285,62 @@ def cmd_tune(args):
     return 0
 
 
+def _positive_int(flag, value):
+    from ncptc_jax.app.config import ConfigError
+
+    if value is not None and not value >= 1:
+        raise ConfigError(flag, f"{value!r}: must be an integer >= 1")
+    return value
+
+
+def cmd_sweep(args):
+    """A Monte Carlo study of the config's [sweep] distributions (app/sweep.py; docs/sweeps.md)."""
+    import os
+
+    from ncptc_jax.app.config import ConfigError
+
+    names = None if args.controllers is None else _check_controllers([x.strip() for x in args.controllers.split(",")])
+    for flag in ("n", "chunk", "host_devices"):
+        _positive_int("--" + flag.replace("_", "-"), getattr(args, flag))
+    if args.seed is not None and not 0 <= args.seed < 2**31:
+        raise ConfigError("--seed", f"{args.seed!r}: must be in [0, 2^31)")
+    manual = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
+    if any(manual) and not all(manual):
+        raise ConfigError("--coordinator", "--coordinator HOST:PORT, --num-processes P and --process-id I go together")
+    if all(manual):
+        if args.distributed == "auto":
+            raise ConfigError("--distributed", "'auto' and --coordinator exclude each other")
+        if ":" not in args.coordinator:
+            raise ConfigError("--coordinator", f"{args.coordinator!r}: expected HOST:PORT")
+        if not (args.num_processes >= 1 and 0 <= args.process_id < args.num_processes):
+            raise ConfigError("--process-id", f"{args.process_id}: must be in [0, --num-processes = {args.num_processes})")
+    cfg = _load(args.config)
+    _warn(cfg, names or cfg["sweep"]["controllers"] or [cfg["controller"]["name"]])
+    if args.host_devices and "XLA_FLAGS" not in os.environ:  # read when the CPU client starts
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.host_devices}"
+    from ncptc_jax.app.sweep import init_distributed, run_sweep
+
+    init_distributed(args.coordinator, args.num_processes, args.process_id, auto=args.distributed == "auto")
+    doc = run_sweep(cfg, Path(args.out), n=args.n, chunk=args.chunk, seed=args.seed, controllers=names,
+                    resume=args.resume, progress=not args.no_progress, figures=False if args.no_figures else None)
+    for name, s in (doc.get("controllers_summary") or {}).items():
+        print(f"  {name:20s} {s['rollouts']} rollouts: violating {s['violating']}, diverged {s['diverged']}, "
+              f"P(violation) <= {s['violation_probability_upper_95']:.3g} (95 % one-sided Clopper-Pearson)")
+    if doc:
+        print(f"-> {args.out}/summary.json ({doc['rows']} rows in {args.out}/rollouts*.parquet, {doc['wall_s']:.0f} s)")
+    return 0
+
+
 def cmd_excite(args):
     from ncptc_jax.tune.excite import main as excite_main
 
     return excite_main(args)
+
+
+def cmd_init(args):
+    from ncptc_jax.tune.init import main as init_main
+
+    return init_main(args)
 
 
 def cmd_bench(args):
@@ -322,6 +381,9 @@ def main(argv=None):
     p.add_argument("--out", default="out/run")
     p.add_argument("--controller", default=None)
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--from-sweep", metavar="DIR", default=None,
+                   help="rerun rollout --row of the sweep in DIR alone (same inputs; its metrics are the row's)")
+    p.add_argument("--row", type=int, default=0, help="--from-sweep: the rollout's index")
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("compare", parents=[common], help="run every controller on a case")
     p.add_argument("config")
@@ -371,7 +433,38 @@ def main(argv=None):
     p.add_argument("--out", default="out/excite")
     p.add_argument("--iters", type=int, default=None, help="optimiser iterations (default excite.iters)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--sigma", type=float, default=None,
+                   help="learning.sigma of the written config (default: 0.5 x the excitation level reached)")
     p.set_defaults(fn=cmd_excite)
+    p = sub.add_parser("init", parents=[common], help="write a complete, commented config for an arm from its MJCF or "
+                                                      "URDF file (docs/own-arm.md)")
+    p.add_argument("model", help="an MJCF or URDF file, or a shipped model name")
+    p.add_argument("--out", required=True, help="the config to write (.toml)")
+    p.add_argument("--controller", default="nclptc", help="controller.name (default nclptc)")
+    p.add_argument("--task", default="tracking", help="tracking (default), regulation or excitation")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.set_defaults(fn=cmd_init)
+    p = sub.add_parser("sweep", parents=[common], help="a Monte Carlo study of the config's [sweep] distributions "
+                                                       "(docs/sweeps.md)")
+    p.add_argument("config")
+    p.add_argument("--n", type=int, default=None, help="rollouts per controller (default sweep.n)")
+    p.add_argument("--out", default="out/sweep")
+    p.add_argument("--chunk", type=int, default=None, help="rollouts per compiled call over all devices (default sweep.chunk)")
+    p.add_argument("--seed", type=int, default=None, help="the study's seed (default sweep.seed)")
+    p.add_argument("--controllers", default=None, help="comma-separated (default sweep.controllers, else controller.name)")
+    p.add_argument("--resume", action="store_true", help="continue the sweep in --out, keeping its finished chunks")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--host-devices", type=int, default=None,
+                   help="CPU: split the host into this many JAX devices (XLA_FLAGS, when not set already)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="several processes: the coordinator's address (process 0 serves it; no authentication: "
+                        "a trusted network only)")
+    p.add_argument("--num-processes", type=int, default=None)
+    p.add_argument("--process-id", type=int, default=None)
+    p.add_argument("--distributed", default="off", choices=["off", "auto"],
+                   help="auto: jax.distributed.initialize() with what it detects (SLURM, Open MPI, ...)")
+    p.set_defaults(fn=cmd_sweep)
     p = sub.add_parser("bench", parents=[common], help="throughput benchmarks")
     p.add_argument("--out", default="out/bench")
     p.add_argument("--quick", action="store_true")

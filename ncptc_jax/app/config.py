@@ -155,6 +155,9 @@ COMMON: dict[str, dict[str, tuple]] = {
         # CMA-ES's initial sigma)
         "sigma": ("float", 0.7, POS),
         "blackbox_chunk": ("int", 1, _rng(1, 1 << 16)), "per_joint": ("bool", False, None),
+        # the training and held-out batches split over every device (of every process under
+        # jax.distributed): 'auto' where more than one device divides both batch sizes
+        "shard": ("str", "auto", ("auto", "on", "off")),
         # NCLPTC's Gamma: 'scalar' one multiplier, 'diagonal' one per estimated parameter
         "gamma": ("str", "scalar", ("scalar", "diagonal")),
         # the gains tuned.toml holds: "best", the lowest training cost of the methods run;
@@ -182,6 +185,34 @@ COMMON: dict[str, dict[str, tuple]] = {
         "rate_max": ("float", INF, POS),      # torque-rate limit [N m/s]; inf: off
         "max_bad_steps": ("int", 20, _rng(1, 1_000_000)),  # consecutive non-finite steps before a fault
         "deadline": ("float", 0.0, _rng(0.0, 1.0)),  # [s]; 0: the control period
+    },
+    # `ncptc sweep` (app/sweep.py, sim/sweep.py; docs/sweeps.md): a Monte Carlo study. Every
+    # range is uniform, [lo, hi]; an empty range keeps the configured value. Per-joint ranges
+    # are one [lo, hi] for every joint or one [lo, hi] per joint ([[lo0, hi0], [lo1, hi1]]).
+    "sweep": {
+        "n": ("int", 1000, _rng(1, 10**9)),          # rollouts per controller (--n)
+        "seed": ("int", 0, _rng(0, 2**31 - 1)),      # rollout k's inputs: fold_in(PRNGKey(seed), k) (--seed)
+        "chunk": ("int", 256, _rng(1, 1 << 20)),     # rollouts per compiled call, over every device (--chunk)
+        # rollouts one device runs at a time within a chunk; 0: 64 on CPU (jaxlib 0.10's batched
+        # LAPACK kernels can deadlock several host devices above that), no limit elsewhere
+        "device_batch": ("int", 0, _rng(0, 1 << 20)),
+        "controllers": ("any", [], None),            # [] : [controller.name] (--controllers)
+        # the initial error: "fixed" initial.e0; "scale" initial.e0 x U(e0_scale) per joint;
+        # "box" U(-e0_box chi0, e0_box chi0) per joint. The support must lie inside the initial
+        # bounds of eq. 9, |e0| < chi0, so every sample is a valid condition (none is clipped)
+        "e0": ("str", "fixed", ("fixed", "scale", "box")),
+        "e0_scale": ("vec", [], None),
+        "e0_box": ("vec_n", 0.9, _rng(0.0, 1.0, False, True)),
+        "payload": ("vec", [], None),                # plant parameters x U(lo, hi) (plants.scale_payload)
+        "nominal": ("vec", [], None),                # each nominal-model parameter x U(lo, hi), independently
+        "theta_hat0_scale": ("vec", [], None),       # theta_hat(0) = U(lo, hi) x theta (faults.theta_hat0_scale)
+        "d_amp": ("any", [], None), "d_freq": ("any", [], None), "d_phase": ("any", [], None),
+        "d_bias": ("any", [], None), "noise_q": ("any", [], None), "noise_qd": ("any", [], None),
+        # gain multipliers U(lo, hi) per controller: {nclptc = {"smc.k" = [0.8, 1.25]}}, paths
+        # into the controller's gains pytree (checked when the sweep is built)
+        "gains": ("any", {}, None),
+        "worst": ("int", 4, _rng(0, 64)),            # rollouts of smallest margin re-run for the figure
+        "figures": ("bool", True, None),
     },
 }
 
@@ -328,16 +359,25 @@ def arm_dof(raw: dict) -> int:
     model = arm.get("model", "")
     if not isinstance(model, str) or not model:
         raise ConfigError("arm.model", "required for kind = 'mjcf': a shipped model name ('vp6242', 'panda', "
-                          "'two_link') or a path to an MJCF file")
+                          "'two_link', 'three_link') or a path to an MJCF or URDF file")
+    return int(load_model("arm.model", model)[0].nv)
+
+
+def load_model(field: str, model: str):
+    """(MjModel, text, name) of a model source (models/arm.py: _model_from), with every
+    problem as a ConfigError naming `field`: a missing file, MuJoCo's compile error, or what
+    is out of scope (models/urdf.py: ModelError, whose message names the joint or link)."""
     from ncptc_jax.models.arm import _model_from
+    from ncptc_jax.models.urdf import ModelError
 
     try:
-        m, _, _ = _model_from(model)
+        return _model_from(model)
     except FileNotFoundError as exc:
-        raise ConfigError("arm.model", str(exc)) from None
+        raise ConfigError(field, str(exc)) from None
+    except ModelError as exc:
+        raise ConfigError(field, str(exc)) from None
     except ValueError as exc:
-        raise ConfigError("arm.model", f"MuJoCo could not load it: {exc}") from None
-    return int(m.nv)
+        raise ConfigError(field, f"MuJoCo could not load it: {exc}") from None
 
 
 def validate(raw: dict) -> dict:
@@ -473,11 +513,95 @@ def _check_relations(c: dict) -> None:
             if not ex["q_min"][i] < ex["q_max"][i]:
                 raise ConfigError(f"excite.q_min[{i}]", f"must be < excite.q_max[{i}] = {ex['q_max'][i]:g}")
     _check_tuning(c["tuning"])
+    _check_sweep(c)
     th = c["tuning"]["horizon"] / r["dt"]
     if abs(th - round(th)) > 1e-6 * max(1.0, th) or round(th) < 1:
         raise ConfigError("tuning.horizon", f"must be a whole number (>= 1) of steps of run.dt = {r['dt']:g}")
     if c["plant"]["kind"] == "mjx" and c["faults"]["payload_time"] != INF:
         raise ConfigError("faults.payload_time", "payload changes are supported on the closed-form plant only")
+
+
+def _sweep_range(field, v, lo_min=None, positive=False):
+    """[] -> None; [lo, hi] -> (lo, hi), finite, lo <= hi, lo >= lo_min (> 0 if positive)."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if v is None or (isinstance(v, list) and not v):
+        return None
+    if not isinstance(v, list) or len(v) != 2 or not all(_is_num(x) for x in v):
+        raise ConfigError(field, f"{v!r}: expected a range [lo, hi] (two numbers) or [] (not sampled)")
+    lo, hi = float(v[0]), float(v[1])
+    _check_finite(field, lo)
+    _check_finite(field, hi)
+    if not lo <= hi:
+        raise ConfigError(field, f"{v!r}: needs lo <= hi")
+    if positive and not lo > 0:
+        raise ConfigError(field, f"{v!r}: multipliers must be > 0")
+    if lo_min is not None and lo < lo_min:
+        raise ConfigError(field, f"{v!r}: values must be >= {lo_min:g}")
+    return lo, hi
+
+
+def _sweep_joint_ranges(field, v, n, lo_min=None):
+    """[] -> None; [lo, hi] (every joint) or [[lo, hi]] * n -> (n, 2) float64."""
+    if v is None or (isinstance(v, list) and not v):
+        return None
+    if isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+        if len(v) != n:
+            raise ConfigError(field, f"expected {n} ranges (one [lo, hi] per joint), got {len(v)}")
+        return np.asarray([_sweep_range(f"{field}[{j}]", r, lo_min) for j, r in enumerate(v)], np.float64)
+    r = _sweep_range(field, v, lo_min)
+    return np.asarray([r] * n, np.float64)
+
+
+def _check_sweep(c: dict) -> None:
+    """[sweep]: the ranges (normalised in place: None or (lo, hi); per-joint ranges (n, 2)),
+    the controllers and gain multipliers, and that every initial error the distribution can
+    draw lies inside the initial bounds of eq. 9 (|e0_j| < chi0_j for either sign of e0)."""
+    sw, n = c["sweep"], c["n"]
+    chi0 = c["ppf"]["chi0"]
+    ctrls = sw["controllers"]
+    allowed = SCHEMA["controller"]["name"][2]
+    if not isinstance(ctrls, list) or not all(isinstance(x, str) for x in ctrls) or len(set(ctrls)) != len(ctrls):
+        raise ConfigError("sweep.controllers", f"{ctrls!r}: must be a list of distinct controller names")
+    for i, x in enumerate(ctrls):
+        registry.get(x, f"sweep.controllers[{i}]")
+    for key, pos in (("payload", True), ("nominal", True)):
+        sw[key] = _sweep_range(f"sweep.{key}", sw[key], positive=pos)
+    sw["theta_hat0_scale"] = _sweep_range("sweep.theta_hat0_scale", sw["theta_hat0_scale"], lo_min=0.0)
+    th0 = c["learning"]["theta_hat0"]
+    if sw["theta_hat0_scale"] is not None and th0 is not None and len(th0):
+        raise ConfigError("sweep.theta_hat0_scale", "no effect: learning.theta_hat0 is given explicitly")
+    for key, lo_min in (("d_amp", 0.0), ("d_freq", 0.0), ("d_phase", None), ("d_bias", None), ("noise_q", 0.0),
+                        ("noise_qd", 0.0)):
+        sw[key] = _sweep_joint_ranges(f"sweep.{key}", sw[key], n, lo_min)
+    sw["e0_scale"] = _sweep_range("sweep.e0_scale", sw["e0_scale"])
+    if sw["e0"] == "scale":
+        if sw["e0_scale"] is None:
+            raise ConfigError("sweep.e0_scale", "required with sweep.e0 = 'scale': a range [lo, hi] of multipliers")
+        e0 = c["initial"]["e0"]
+        top = max(abs(sw["e0_scale"][0]), abs(sw["e0_scale"][1]))
+        for j in range(n):
+            if not top * abs(e0[j]) < chi0[j]:
+                raise ConfigError("sweep.e0_scale", f"{list(sw['e0_scale'])} draws |e0[{j}]| up to {top * abs(e0[j]):g}, "
+                                  f"outside the initial bounds of eq. 9 (|e0| < ppf.chi0[{j}] = {chi0[j]:g})")
+    g = sw["gains"]
+    if not isinstance(g, dict):
+        raise ConfigError("sweep.gains", f"{g!r}: must be a table {{controller = {{\"path\" = [lo, hi]}}}}")
+    norm = {}
+    for name, tab in g.items():
+        if name not in allowed:
+            raise ConfigError(f"sweep.gains.{name}", f"unknown controller; allowed: {list(allowed)}")
+        if not isinstance(tab, dict) or not tab:
+            raise ConfigError(f"sweep.gains.{name}", "must be a non-empty table {\"path\" = [lo, hi]}")
+        norm[name] = {}
+        for path, r in tab.items():
+            if not isinstance(path, str) or not path or any(not p.isidentifier() for p in path.split(".")):
+                raise ConfigError(f"sweep.gains.{name}", f"{path!r}: a gain path is dotted names ('smc.k', 'Tc')")
+            rr = _sweep_range(f"sweep.gains.{name}.{path}", r, positive=True)
+            if rr is None:
+                raise ConfigError(f"sweep.gains.{name}.{path}", "must be a range [lo, hi]")
+            norm[name][path] = rr
+    sw["gains"] = norm
 
 
 TUNING_METHODS = ("gradient", "random", "cma_es")
@@ -544,6 +668,7 @@ def read_raw(path, _depth=0) -> dict:
         raise ConfigError("<file>", f"{path}: no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<file>", f"{path}: not valid TOML ({exc})") from None
+    _resolve_model_path(raw, path)
     if "base" in raw:
         b = raw.pop("base")
         if not isinstance(b, str):
@@ -552,6 +677,25 @@ def read_raw(path, _depth=0) -> dict:
             raise ConfigError("base", "too many nested base configs")
         raw = _merge(read_raw(path.parent / b, _depth + 1), raw)
     return raw
+
+
+def _resolve_model_path(raw: dict, path: Path) -> None:
+    """A relative `arm.model` path (a file name with a suffix: `arm.urdf`, `../models/arm.xml`)
+    is read relative to the folder of the config that gives it, where that file exists,
+    and replaced by its absolute path, so `ncptc run CONFIG` works from any working
+    directory and configs written from this one (`ncptc excite`, `ncptc tune`) keep
+    pointing at it. Otherwise it stays as given (relative to the working directory, as
+    before); shipped model names (no suffix) and inline XML are left alone."""
+    arm = raw.get("arm")
+    model = arm.get("model") if isinstance(arm, dict) else None
+    if not isinstance(model, str) or not model or model.lstrip().startswith("<"):
+        return
+    p = Path(model)
+    if not p.suffix or p.is_absolute():
+        return
+    cand = path.parent / p
+    if cand.is_file():
+        arm["model"] = str(cand.resolve())
 
 
 def apply_overrides(raw: dict, overrides: dict | None) -> dict:

@@ -165,7 +165,7 @@ _REGISTRY: dict[str, ControllerEntry] = {}
 # the config's common tables (app/config.py checks that it defines no other): no controller
 # may take one of these names
 RESERVED = frozenset({"run", "arm", "plant", "initial", "reference", "ppf", "controller", "learning", "tuning",
-                      "faults", "realtime", "excite", "n", "base"})
+                      "faults", "realtime", "excite", "sweep", "n", "base"})
 
 
 def register(entry: ControllerEntry) -> ControllerEntry:

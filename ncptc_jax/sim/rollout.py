@@ -94,6 +94,10 @@ class Metrics(NamedTuple):
     last_violation: jax.Array  # time of the last violating step (-inf if none): re-entry after it
     inside_now: jax.Array  # bool: the latest step was inside the bounds (and finite)
     violation_depth: jax.Array  # integral over time of max(0, -margin) [s]: how far and how long outside
+    # (n,) time of the last step at which joint j was outside its steady band
+    # (d_lo chi_inf, d_hi chi_inf) (-inf if never; NaN counts as outside): the streaming form
+    # of metrics.settle_time (sim/sweep.py: settle_times), exact whatever is recorded
+    band_last_outside: jax.Array = None
 
 
 class Trajectory(NamedTuple):
@@ -165,6 +169,7 @@ def update_metrics(ppf, m: Metrics, d_lo, d_hi, t, k, q, qd, q_d, tau_app, tau_p
         inside_now=~(bad | ~finite),
         violation_depth=m.violation_depth + dt * jnp.maximum(-jnp.min(jnp.where(jnp.isfinite(tr.margin), tr.margin, 0.0)),
                                                               0.0),
+        band_last_outside=jnp.where(~((e > d_lo * ppf.chi_inf) & (e < d_hi * ppf.chi_inf)), t, m.band_last_outside),
     )
     return met, tr, tau_safe
 
@@ -174,7 +179,8 @@ def init_metrics(n, dtype) -> Metrics:
     inf = jnp.asarray(jnp.inf, dtype)
     return Metrics(violations=jnp.int32(0), first_violation=inf, min_margin=inf, ise=z, iae=z, effort=z, tau_peak=z,
                    tau_tv=z, ie_time=inf, nonfinite=jnp.int32(0), first_nonfinite=inf, last_violation=-inf,
-                   inside_now=jnp.asarray(True), violation_depth=jnp.zeros((), dtype))
+                   inside_now=jnp.asarray(True), violation_depth=jnp.zeros((), dtype),
+                   band_last_outside=jnp.full((n,), -jnp.inf, dtype))
 
 
 def _step(scn: Scenario, p: RolloutParams, c: _Carry):
