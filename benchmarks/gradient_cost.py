@@ -79,6 +79,9 @@ def measure(name, modes, repeat, vp_horizon):
 
 
 def main(argv=None):
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="out/gradient_cost.json")
     ap.add_argument("--problems", default=",".join(PROBLEMS))
@@ -87,7 +90,7 @@ def main(argv=None):
     ap.add_argument("--vp-horizon", type=float, default=0.3)
     a = ap.parse_args(argv)
     modes = [m for m in a.modes.split(",") if m]
-    res = {"command": "python benchmarks/gradient_cost.py " + " ".join(argv or []),
+    res = {"command": "python benchmarks/gradient_cost.py " + " ".join(argv),
            "device": str(jax.devices()[0].device_kind), "host": platform.node(),
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
            "problems": {}}

@@ -9,8 +9,7 @@ Every figure of a results page is read here from a field of a result file (or is
 table of one, copied verbatim), and each page ends with its source files, each with the
 command, host, date and commit that MANIFEST.toml gives it. The output is a pure function
 of those files (no clock, no machine): tests/test_docs.py checks that the committed pages
-and the README's table between the markers equal it. Pages written by other generators
-(docs/results/tuning.md) are left alone.
+and the README's table between the markers equal it.
 """
 from __future__ import annotations
 
@@ -522,17 +521,167 @@ def page_robustness(pg: Page) -> dict:
     return out
 
 
+
+# the tuning studies (docs/tuning.md): (result file stem, title, the config that ran it)
+TUNES = (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, the shipped table: 6 variables",
+          "configs/case1_regulation.toml"),
+         ("tuning/case1_high_tune_cpu2_20261217", "Case 1, per-joint gains and a diagonal Gamma: 16 variables",
+          "configs/tuning/case1_high.toml"),
+         ("tuning/case1_identification_tune_cpu2_20261217", "Case 1 with the identification term: 6 variables, 3 s",
+          "configs/tuning/case1_identification.toml"),
+         ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, per-joint gains and a diagonal Gamma: 71 variables",
+          "configs/tuning/vp6242_high.toml"))
+METHOD_NAMES = {"gradient": "gradient", "random": "random search", "cma_es": "CMA-ES"}
+
+
+def gain(v) -> str:
+    """A tuned gain: a number, or [a, b, ...] per joint or parameter."""
+    return "[" + ", ".join(num(x) for x in v) + "]" if isinstance(v, list) else num(v)
+
+
+def first_reaching(curve, target):
+    """The budget (FRE) at which a tuning curve's best held-out cost first is at or below target."""
+    for fre, _, c in curve:
+        if c is not None and target is not None and c <= target * (1 + 1e-12):
+            return fre
+    return None
+
+
+def cost_at(curve, fre):
+    """The best held-out cost of a curve once `fre` was spent (the last point at or before it)."""
+    out = None
+    for f, _, c in curve:
+        if f <= fre + 1e-9:
+            out = c
+    return out
+
+
+def page_tuning(pg: Page) -> dict:
+    front(pg, "`ncptc tune`: the gradient tuner, random search and CMA-ES, each with the same budget in "
+              "forward-rollout equivalents (FRE: a training rollout is 1, a gradient of the batch B × its "
+              "measured cost), on the same training batch and cost; each method's best candidate by "
+              "*training* cost is then checked on a held-out batch. The curves are the held-out cost of "
+              "each method's best-by-training candidate against the budget spent. How it works: "
+              "[tuning](../tuning.md).")
+    heads = {}
+    rel = "tuning/gradient_cost_cpu2_20261217.json"
+    if rel in pg.manifest:
+        js = pg.json(rel)
+        rows = []
+        for name, prob in js["problems"].items():
+            t = prob["timings"]
+            r = lambda k: num(t[k]["ratio"], 2) if k in t else "–"
+            rows.append([name, integer(prob["variables"]), integer(prob["steps"]), integer(prob["batch"]),
+                         r("forward"), r("reverse"), r("checkpoint_2"), r("checkpoint_3"),
+                         f"{prob['auto']['mode']}, depth {prob['auto']['levels']}"])
+        pg.add("## The cost of one gradient", f"{pg.host_date(rel)}. Each figure is the time of one gradient of "
+               "the training batch over the time of the forward rollouts of the same batch, both compiled, "
+               "in one process (the shortest of several calls).",
+               table(["problem", "variables", "steps", "batch", "forward mode", "reverse", "reverse, depth 2",
+                      "reverse, depth 3", "`grad_mode = \"auto\"` picks"], rows))
+        heads["gradient_cost"] = {n: p["timings"] for n, p in js["problems"].items()}
+    for stem, title, cfg in TUNES:
+        rel = stem + ".json"
+        if rel not in pg.manifest:
+            continue
+        js = pg.json(rel)
+        h0 = js["initial"]["heldout"]["cost"]
+        ms = js["methods"]
+        cma_final = ms.get("cma_es", {}).get("heldout", {}).get("cost")
+        cma_budget = ms.get("cma_es", {}).get("spent")
+        rows = []
+        for m, r in ms.items():
+            hc = r["heldout"]["cost"]
+            reach = first_reaching(js["curves"][m], cma_final) if m != "cma_es" and cma_final is not None else None
+            rows.append([METHOD_NAMES.get(m, m), integer(r["spent"]), seconds(r["wall_s"], 3), num(r["train_cost"]),
+                         f"{num(hc)} ({pct(hc / h0 - 1, 2)})", integer(r["heldout"]["ppb_violations"]),
+                         num(r["heldout"]["tau_peak"]),
+                         "–" if m == "cma_es" else (integer(reach) if reach is not None else "never")])
+        g = js["gradient"]
+        pg.add(f"## {title}",
+               f"`ncptc tune {cfg}`; {pg.host_date(rel)}. {integer(js['variables'])} variables, budget "
+               f"{integer(js['budget_fre'])} FRE per method; gradients in {g['mode']} mode "
+               f"(checkpoint depth {g['checkpoint_levels']}), one gradient = {num(g['grad_fre'], 3)} forward "
+               f"rollouts ({g['source']}). Held-out cost at the configured gains: {num(h0)}.",
+               table(["method", "FRE spent", "wall", "training cost", "held-out cost (change)",
+                      "held-out violating steps", "held-out peak τ [N m]",
+                      "FRE at which its curve reached CMA-ES's final held-out cost"], rows))
+        if "gradient" in ms and cma_final is not None:
+            g_curve, c_curve = js["curves"]["gradient"], js["curves"]["cma_es"]
+            marks = [f for f in (cma_budget / 8, cma_budget / 4, cma_budget / 3, cma_budget / 2, cma_budget)]
+            pg.add("Best held-out cost so far at fractions of the budget:",
+                   table(["FRE spent"] + [integer(f) for f in marks],
+                         [["gradient"] + [num(cost_at(g_curve, f)) for f in marks],
+                          ["CMA-ES"] + [num(cost_at(c_curve, f)) for f in marks]]))
+        png = stem + ".png"
+        if png in pg.manifest:
+            pg._use(png)
+            pg.add(f"![tuning curves of {title}](../../benchmarks/results/{png})")
+        ident = {m: r.get("identification") for m, r in ms.items() if r.get("identification")}
+        if ident and js["cost_weights"]["w_param"] > 0:
+            rows = [[METHOD_NAMES.get(m, m), num(i["Tf"], 3), num(i["worst_after_Tf"]),
+                     f"{i['rollouts_within_5pct_after_Tf']} / {i['rollouts']}" if i["worst_after_Tf"] is not None else "–",
+                     num(i["worst_final"])] for m, i in ident.items()]
+            pg.add("Identification on the held-out rollouts (worst relative error of any parameter):",
+                   table(["method", "T_f [s]", "worst from T_f on", "rollouts within 5 % from T_f", "worst at the end"], rows))
+        sel = js["selected_method"]
+        gains = ", ".join(f"{k} {gain(v)}" for k, v in js["final_gains"].items())
+        pg.add(f"`tuned.toml` holds the gains of the method with the lowest training cost: "
+               f"{METHOD_NAMES.get(sel, sel)} ({gains}).")
+        heads[stem] = {"h0": h0, "methods": {m: r["heldout"]["cost"] for m, r in ms.items()},
+                       "reach": {m: first_reaching(js["curves"][m], cma_final) for m in ms if m != "cma_es"},
+                       "cma_budget": cma_budget, "variables": js["variables"]}
+    rel = "tuning/case1_identification_tradeoff_cpu2_20261217.json"
+    if rel in pg.manifest:
+        js = pg.json(rel)
+        rows = []
+        for key, label in (("tracking_only", "tracking-only tune"), ("identification_aware", "identification-aware tune")):
+            r = js[key]
+            i = r["identification"]
+            rows.append([label, METHOD_NAMES.get(r["selected_method"], r["selected_method"]), num(r["tracking_cost"]),
+                         num(r["terms"]["param"]), num(i["Tf"], 3), num(i["worst_after_Tf"]),
+                         f"{i['rollouts_within_5pct_after_Tf']} / {i['rollouts']}" if i["worst_after_Tf"] is not None else "–",
+                         integer(r["ppb_violations"])])
+        pg.add("## Tracking against identification",
+               f"{pg.host_date(rel)}. Both tunes' selected gains on the identification config's held-out batch "
+               f"(3 s rollouts, the same cost weights): the tracking part of the cost (ISE, effort, torque "
+               f"variation, barrier) and the identification from T_f on. Tracking cost ratio "
+               f"(identification-aware / tracking-only): {num(js['tracking_cost_ratio'], 3)}.",
+               table(["gains", "method", "tracking cost", "identification term", "T_f [s]",
+                      "worst parameter error from T_f on", "rollouts within 5 % from T_f", "violating steps"], rows))
+        heads["tradeoff"] = js
+    rel = "tuning/gradient_alignment_cpu2_20261217.json"
+    if rel in pg.manifest:
+        js = pg.json(rel)
+        rows = []
+        for pt in js["points"]:
+            hs = list(pt["trend"])
+            for h in hs:
+                rows.append([f"`{pt['point']}`", integer(pt["variables"]), num(pt["train_cost"]), h,
+                             num(pt["surrogate"][h]["cosine"], 3), num(pt["surrogate"][h]["norm_ratio"], 2),
+                             num(pt["exact"][h]["cosine"], 3), num(pt["exact"][h]["norm_ratio"], 2)])
+        pg.add("## Where the gradients point",
+               f"{pg.host_date(rel)}. At each point, the cosine between a pathwise gradient and the central "
+               "difference of the training cost of the controller as configured over ±h in the log "
+               "coordinates (the trend, which averages the sat switch's fine-scale sawtooth), and the ratio of "
+               "their norms: the smooth surrogate's gradient (what the tuner follows) and the exact one of the "
+               "sat controller.",
+               table(["point", "variables", "training cost", "h", "surrogate: cosine", "surrogate: norm ratio",
+                      "exact: cosine", "exact: norm ratio"], rows))
+    return heads
+
 PAGES = (("cases", "The paper's cases at the paper's gains", page_cases),
          ("compare_tuned", "Every controller tuned the same way", page_compare_tuned),
          ("excitation", "Exciting references", page_excitation),
          ("throughput", "Throughput: 2-link and n-link loops, CPU and GPU", page_throughput),
          ("realtime", "Real-time control", page_realtime),
-         ("robustness", "Robustness", page_robustness))
+         ("robustness", "Robustness", page_robustness),
+         ("tuning", "Gain tuning: gradients against black boxes", page_tuning))
 
 
 # --------------------------------------------------------------------------- index, headline
 
-def index_page(manifest: dict, used: dict[str, list[str]], tuning_page: bool = False) -> str:
+def index_page(manifest: dict, used: dict[str, list[str]]) -> str:
     quoted = {rel: name for name, rels in used.items() for rel in rels}
     lines = ["# Results", "", GENERATED, "",
              "Every figure these pages quote is read from a committed result file under "
@@ -543,9 +692,7 @@ def index_page(manifest: dict, used: dict[str, list[str]], tuning_page: bool = F
              "that they are up to date.", ""]
     for name, title, _ in PAGES:
         lines.append(f"* [{title}]({name}.md)")
-    lines += ["* The gain tuner's results: " + ("[tuning](tuning.md)" if tuning_page else "`docs/results/tuning.md`")
-              + ", written by the tuning study's own generator.", "",
-              "## Every result file and the page that quotes it", ""]
+    lines += ["", "## Every result file and the page that quotes it", ""]
     rows = [[f"`{rel}`", f"[{name}]({name}.md)" if (name := quoted.get(rel)) else "–"] for rel in sorted(manifest)]
     lines += [table(["file", "quoted on"], rows), ""]
     return "\n".join(lines)
@@ -608,7 +755,7 @@ def build(root: Path = ROOT) -> dict[str, str]:
         heads[name] = fn(pg)
         out[f"docs/results/{name}.md"] = pg.render()
         used[name] = pg.used
-    out["docs/results/index.md"] = index_page(manifest, used, (root / "docs" / "results" / "tuning.md").exists())
+    out["docs/results/index.md"] = index_page(manifest, used)
     out["README.md"] = replace_headline((root / "README.md").read_text(), headline(heads))
     return out
 

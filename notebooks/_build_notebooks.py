@@ -104,33 +104,36 @@ for a in ax: a.legend(fontsize=8); a.set_xlabel("t [s]")
 plt.show()""",
 ]),
 "03_gain_tuning": dict(
-title="Gain tuning: the paper's gains against tuned ones",
-question="""**Question.** Starting from the paper's Case 1 gains, how far does the gradient tuner lower the
-held-out cost (tracking, effort, torque variation, a barrier on the bound margin) while
-keeping the predefined-time constraints ω ≥ 1/(k(ι−1)) + e^{λ/2e}/k and ι > 1 at every
-iterate, and how does it compare with random search at the same rollout budget?""",
+title="Gain tuning: the paper's gains against tuned ones, gradients against black boxes",
+question="""**Question.** Starting from the paper's Case 1 gains, how far do the gradient tuner, random
+search and CMA-ES lower the held-out cost (tracking, effort, torque variation, a barrier on the
+bound margin) at the same budget in forward-rollout equivalents, while the predefined-time
+constraints ω ≥ 1/(k(ι−1)) + e^{λ/2e}/k and ι > 1 hold at every candidate (docs/tuning.md)?""",
 cells=[
-"""import tempfile
-c = nc.load_config("case1_regulation")
+"""c = nc.load_config("case1_regulation", {"tuning.budget": 1280.0})   # the shipped table at half its budget
 if SHORT:
-    c = nc.load_config("case1_regulation", {"tuning.iters": 3, "tuning.batch": 2, "tuning.heldout": 2, "tuning.horizon": 0.3})
-res = nc.tune(c, tempfile.mkdtemp(), progress=False)
-for k in ["train_initial_cost", "train_final_cost", "heldout_initial_cost", "heldout_final_cost",
-          "heldout_ppb_violations", "rollouts_used", "wall_time_s"]:
-    print(f"{k:24s} {res[k]}")
-print("random search at the same budget: held-out", res["blackbox"]["heldout_cost"])
-print("tuned gains:", res["final_gains"])""",
-"""h = res["history"]
-fig, ax = plt.subplots(1, 2, figsize=(12, 3.5))
-ax[0].plot([x["iter"] for x in h], [x["cost"] for x in h], label="training cost (sat, as configured)")
-if "surrogate_cost" in h[0]:  # the tuner follows the gradient of the C^1 switch (ncptc_jax/tune/tuner.py)
-    ax[0].plot([x["iter"] for x in h], [x["surrogate_cost"] for x in h], "--", label="surrogate (softsat)")
-ax[0].axvline(res["selected_iter"], color="k", ls=":", label="selected iterate")
-ax[0].legend(); ax[0].set_xlabel("iteration")
-ax[1].semilogy([x["iter"] for x in h], [x["omega_margin"] for x in h], label="omega - its bound")
-ax[1].semilogy([x["iter"] for x in h], [x["iota_margin"] for x in h], label="iota - 1")
-ax[1].legend(); ax[1].set_title("the constraints' margins (positive at every iterate)")
-plt.show()""",
+    c = nc.load_config("case1_regulation", {"tuning.budget": 24.0, "tuning.batch": 2, "tuning.heldout": 2,
+                                            "tuning.horizon": 0.1, "tuning.screen": 2})
+res = nc.tune_gains(c)
+h0 = res["initial"]["heldout"]["cost"]
+print(f"gradients: {res['gradient']['mode']} mode, one gradient = {res['gradient']['grad_fre']:.2f} forward rollouts")
+for m, r in res["methods"].items():
+    print(f"{m:8s} held-out {h0:.4g} -> {r['heldout']['cost']:.4g} ({r['spent']:.0f} FRE, {r['wall_s']:.0f} s), "
+          f"held-out violations {r['heldout']['ppb_violations']}, margins omega {r['omega_margin']:.3g} iota {r['iota_margin']:.3g}")
+print("selected (lowest training cost):", res["selected_method"], res["final_gains"])""",
+"""fig, ax = plt.subplots(1, 3, figsize=(15, 3.5))
+for m, pts in res["curves"].items():
+    pts = [p for p in pts if p[2] is not None]
+    ax[0].step([p[0] for p in pts], [p[2] for p in pts], where="post", label=m)
+    ax[1].step([p[1] for p in pts], [p[2] for p in pts], where="post", label=m)
+ax[0].set_xlabel("budget spent [forward-rollout equivalents]"); ax[1].set_xlabel("wall time [s]")
+ax[0].set_ylabel("held-out cost of the best so far"); ax[0].legend()
+tr = res["methods"]["gradient"].get("trace", [])
+ax[2].plot([r["it"] for r in tr], [r["surrogate"][0] for r in tr], label="surrogate (softsat) at the iterate")
+ev = [r for r in tr if "train_after" in r]
+ax[2].plot([r["it"] + 1 for r in ev], [r["train_after"][0] for r in ev], "o", label="training cost (sat, as configured)")
+ax[2].set_xlabel("gradient iteration"); ax[2].legend(fontsize=8)
+plt.tight_layout(); plt.show()""",
 """# the constraint surface: omega's bound over (mu, iota) for k = 5
 mu = np.linspace(0.2, 3, 100); iota = np.linspace(1.05, 4, 100)
 M, I = np.meshgrid(mu, iota)

@@ -517,3 +517,20 @@ def test_tuned_config_of_a_config_with_scalar_per_joint_fields(tmp_path):
     p = tmp_path / "t.toml"
     p.write_text(to_toml(out))
     load(p)
+
+
+def test_sharded_batches_give_the_unsharded_result():
+    """tuning.shard: the training and held-out batches split over the 4 forced host devices
+    (tests/conftest.py) give the same tune as on one device, to float rounding."""
+    assert len(jax.devices()) == 4
+    kw = dict(batch=4, heldout=4, budget=24.0, screen=1, methods=["gradient", "cma_es"])
+    one = loop.run_tuning(tiny_cfg(shard="off", **kw))
+    s = loop.setup(tiny_cfg(shard="auto", **kw))
+    assert len(s.train.params.q0.sharding.device_set) == 4
+    many = loop.run_tuning(tiny_cfg(shard="auto", **kw))
+    for m in one["methods"]:
+        a, b = one["methods"][m], many["methods"][m]
+        assert a["spent"] == b["spent"]
+        np.testing.assert_allclose(a["train_cost"], b["train_cost"], rtol=1e-10)
+        np.testing.assert_allclose(a["heldout"]["cost"], b["heldout"]["cost"], rtol=1e-10)
+        np.testing.assert_allclose(np.asarray(a["gains"]["k"]), np.asarray(b["gains"]["k"]), rtol=1e-8)

@@ -93,7 +93,40 @@ def setup(cfg, name: str | None = None) -> Setup:
     ktr, kho = jax.random.split(jax.random.PRNGKey(tc["seed"]))
     train = tuner.make_batch(b.params, tc["batch"], ktr, tc["e0_spread"], tc["payload_spread"], q_d0, b.theta)
     held = tuner.make_batch(b.params, tc["heldout"], kho, tc["e0_spread"], tc["payload_spread"], q_d0, b.theta)
+    devices = shard_devices(tc["shard"], tc["batch"], tc["heldout"])
+    if devices:
+        train, held = shard(train, devices), shard(held, devices)
     return Setup(cfg, b, spec, train, held, name)
+
+
+def shard_devices(mode, *sizes):
+    """The devices the batches are split over: every device of the (global) mesh, for
+    tuning.shard = 'auto' when there is more than one and they divide every batch size
+    (else none), for 'on' always (ConfigError if they do not divide); none for 'off'."""
+    devs = jax.devices()  # all processes' devices under jax.distributed, else the local ones
+    if mode == "off" or (mode == "auto" and (len(devs) < 2 or any(n % len(devs) for n in sizes))):
+        return None
+    bad = [n for n in sizes if n % len(devs)]
+    if bad:
+        raise config.ConfigError("tuning.shard", f"'on' needs batch sizes divisible by the {len(devs)} devices; "
+                                 f"got {list(sizes)}")
+    return devs
+
+
+def shard(batch: tuner.Batch, devices) -> tuner.Batch:
+    """The batch with its leading axis split over `devices` (one mesh axis 'batch'). Every
+    process holds the whole batch (it is drawn from the seed), so each device's block is
+    cut from it; this also works for devices of other processes (jax.distributed)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.asarray(devices), ("batch",))
+
+    def put(x):
+        x = np.asarray(x) if not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+        sh = NamedSharding(mesh, PartitionSpec("batch", *([None] * (np.ndim(x) - 1))))
+        return jax.make_array_from_callback(np.shape(x), sh, lambda idx: x[idx])
+
+    return jax.tree_util.tree_map(put, batch)
 
 
 def tuned_config(raw, u, spec, name="nclptc"):
@@ -356,7 +389,7 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
                           "wall_s": st["wall_s"], "train_cost": st["best_train"],
                           "heldout": _heldout_summary(ev, x, spec), "gains": tuner.gains_dict(u, spec, name),
                           "omega_margin": om, "iota_margin": io, "identification": identification_check(s, u)}
-        for k in ("pop", "gens", "n", "schedule", "start_ids", "screen_c"):
+        for k in ("pop", "gens", "n", "schedule", "start_ids", "screen_c", "trace"):
             if k in st:
                 methods[mname][k] = st[k]
     finite = lambda m: methods[m]["train_cost"] if methods[m]["train_cost"] is not None else math.inf

@@ -300,14 +300,17 @@ class GradientSearch:
             M = U.shape[0]
         opt = self._optimizer(len(sched))
         os_ = self._opt_state(prob, opt, M, st["opt"])
-        _, G = prob.grad(U)
+        V, G = prob.grad(U)
         upd, os_ = opt.vupdate(jnp.asarray(G, prob.dtype), os_, jnp.asarray(U, prob.dtype))
         U = U + np.asarray(upd, np.float64)
         evaluate = self._evaluates(sched, it)
+        row = {"it": it, "starts": st["start_ids"], "surrogate": [_fin(v) for v in V]}
         if evaluate:  # the new iterates' training costs (the controller as configured)
             cs = np.asarray(prob.train_cost(U), np.float64)
             _offer(st, U, cs)
             st["last_c"] = [_fin(c) for c in cs]
+            row["train_after"] = st["last_c"]
+        st.setdefault("trace", []).append(row)
         _charge(st, self._iter_cost(prob, M, evaluate), M * prob.batch * (2 if evaluate else 1))
         st.update(U=U.tolist(), opt=[np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(os_)], it=it + 1)
         if st["it"] >= len(sched):
