@@ -10,8 +10,10 @@ residual memory (tune/tuner.py: plan_gradient) and what grad_mode = 'auto' picks
     python benchmarks/gradient_cost.py --problems case1_scalar --modes forward,reverse --repeat 5
 
 Problems: case1_scalar (Case 1, 6 variables), case1_high (per-joint k, mu, lam, omega, a
-diagonal Gamma and T_c: 16 variables), vp6242_high (the VP-6242 on the MJX plant, the same
-map: 71 variables, on a shortened horizon, --vp-horizon; the ratios hardly depend on it).
+diagonal Gamma and T_c: 16 variables), vp6242_high (the VP-6242 with the same map, on its
+recursive dynamics as configs/tuning/vp6242_high.toml: 71 variables; --vp-horizon shortens
+its horizon). `--skip vp6242_high:forward` leaves out one problem's mode (71 tangents make
+the forward-mode program slow to compile on a CPU).
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from ncptc_jax.tune import loop, tuner
 PROBLEMS = {
     "case1_scalar": ("configs/case1_regulation.toml", {}),
     "case1_high": ("configs/case1_regulation.toml", {"tuning.per_joint": True, "tuning.gamma": "diagonal"}),
-    "vp6242_high": ("configs/tuning/vp6242.toml", {"tuning.per_joint": True, "tuning.gamma": "diagonal"}),
+    "vp6242_high": ("configs/tuning/vp6242_high.toml", {}),
 }
 
 
@@ -49,10 +51,10 @@ def _timed(f, x, repeat):
     return float(np.median(ts)), compile_s, ts
 
 
-def measure(name, modes, repeat, vp_horizon):
+def measure(name, modes, repeat, vp_horizon, skip=()):
     path, ov = PROBLEMS[name]
     ov = dict(ov)
-    if name.startswith("vp6242"):
+    if name.startswith("vp6242") and vp_horizon:
         ov["tuning.horizon"] = vp_horizon
     cfg = config.load(path, ov)
     s = loop.setup(cfg)
@@ -67,6 +69,8 @@ def measure(name, modes, repeat, vp_horizon):
     t_f, c_f, _ = _timed(fwd, flat0, repeat)
     rows = {"forward_rollout": {"s": t_f, "compile_s": c_f, "ratio": 1.0}}
     for mode in modes:
+        if f"{name}:{mode}" in skip:
+            continue
         m, lv = (mode, 1) if mode in ("forward", "reverse") else ("reverse", int(mode.split("_")[1]))
         cost = tuner.make_cost(gscn, s.train, spec, s.name, checkpoint=lv)
         g = jax.jit(tuner.value_and_grad(lambda x: cost(unravel(x)), m))
@@ -87,7 +91,8 @@ def main(argv=None):
     ap.add_argument("--problems", default=",".join(PROBLEMS))
     ap.add_argument("--modes", default="forward,reverse,checkpoint_2,checkpoint_3")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--vp-horizon", type=float, default=0.3)
+    ap.add_argument("--vp-horizon", type=float, default=0.0, help="[s]; 0: the config's tuning.horizon")
+    ap.add_argument("--skip", default="", help="PROBLEM:MODE,... left out")
     a = ap.parse_args(argv)
     modes = [m for m in a.modes.split(",") if m]
     res = {"command": "python benchmarks/gradient_cost.py " + " ".join(argv),
@@ -95,7 +100,7 @@ def main(argv=None):
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
            "problems": {}}
     for name in a.problems.split(","):
-        res["problems"][name] = measure(name, modes, a.repeat, a.vp_horizon)
+        res["problems"][name] = measure(name, modes, a.repeat, a.vp_horizon, set(a.skip.split(",")))
         atomic_write_json(Path(a.out), res)
     print(f"-> {a.out}")
 
