@@ -77,6 +77,8 @@ nav:
       - Throughput: results/throughput.md
       - Real time: results/realtime.md
       - Robustness: results/robustness.md
+      - Tuning: results/tuning.md
+      - Monte Carlo sweeps: results/sweeps.md
   - Notebooks:
       - notebooks/01_reproduce_paper.ipynb
       - notebooks/02_interval_excitation.ipynb

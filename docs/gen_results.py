@@ -670,13 +670,73 @@ def page_tuning(pg: Page) -> dict:
                       "exact: cosine", "exact: norm ratio"], rows))
     return heads
 
+SWEEPS = (("sweep/case1_sweep_n10000_{}_cpu2_20261217", "Case 1 at its full horizon: the shipped `[sweep]` table",
+           "configs/case1_regulation.toml"),)
+
+
+def page_sweeps(pg: Page) -> dict:
+    front(pg, "`ncptc sweep`: Monte Carlo studies over the distributions of a config's `[sweep]` table, one "
+              "table row per rollout. How it works and what the bound means: [sweeps](../sweeps.md).")
+    heads = {}
+    for stem, title, cfg in SWEEPS:
+        rel = stem.format("summary") + ".json"
+        if rel not in pg.manifest:
+            continue
+        js = pg.json(rel)
+        rows = []
+        for name, s in js["controllers_summary"].items():
+            m = s["metrics"]
+            q = lambda key, f: f"{num(m[key]['median'])} ({num(m[key]['q05'])} – {num(m[key][f])})" if key in m else "–"
+            rows.append([name, integer(s["rollouts"]), integer(s["violating"]), integer(s["diverged"]),
+                         num(s["violation_probability_upper_95"]), q("ppb_min_margin", "q95"),
+                         q("param_error_worst_final", "q95"),
+                         ", ".join(f"{k} {v}" for k, v in sorted(s["param_worst_counts"].items(), key=lambda kv: -kv[1])[:3])])
+        pg.add(f"## {title}",
+               f"`ncptc sweep {cfg} --n {js['n']}`; {pg.host_date(rel)}. {integer(js['rows'])} rows, "
+               f"{num(js['horizon_s'], 3)} s each, on {js['processes']} process(es) × {js['devices']} device(s) "
+               f"({js['device']}), {seconds(js['wall_s'], 3)} in all. Initial errors inside the initial bounds "
+               f"for every draw: {js['e0_inside_initial_bounds']}.",
+               table(["controller", "rollouts", "violating", "diverged", "P(violation) ≤ (95 %, one-sided)",
+                      "smallest margin: median (5th – 95th percentile)",
+                      "worst parameter error at the end: median (5th – 95th percentile)",
+                      "parameter that is worst most often"], rows))
+        for part, what in (("histograms", "histograms"), ("worst", "the worst rollouts")):
+            png = stem.format(part) + ".png"
+            if png in pg.manifest:
+                pg._use(png)
+                pg.add(f"![{what} of {title}](../../benchmarks/results/{png})")
+        table_rel = stem.format("rollouts") + ".parquet"
+        if table_rel in pg.manifest:
+            pg._use(table_rel)
+            pg.add(f"The table of every rollout is `benchmarks/results/{table_rel}` (Parquet: pyarrow, polars, "
+                   "DuckDB, pandas).")
+        heads[stem] = js
+    rel = "sweep/sweep_throughput_cpu2_20261217.json"
+    if rel in pg.manifest:
+        js = pg.json(rel)
+        r = js["ratio"]
+        pg.add("## Throughput on the CPU",
+               f"`{pg.manifest[rel]['command']}`; {pg.host_date(rel)}. The sweep's env-steps/s against the bare "
+               f"batched rollout's at the same batch, alternated in one process: ratio {num(r['ratio'], 3)} "
+               f"(sweep {num(r['sweep_env_steps_per_s'])}, bare {num(r['bare_env_steps_per_s'])} env-steps/s, "
+               f"chunk {integer(r['chunk'])}).",
+               table(["chunk", "rollouts/s", "env-steps/s"],
+                     [[integer(c["chunk"]), num(c["rollouts_per_s"]), num(c["env_steps_per_s"])] for c in js["chunk_scan"]]),
+               table(["processes × devices", "rollouts/s", "env-steps/s"],
+                     [[f"{c['processes']} × {c['devices']}", num(c["rollouts_per_s"]), num(c["env_steps_per_s"])]
+                      for c in js["processes"]]))
+        heads["throughput"] = js
+    return heads
+
+
 PAGES = (("cases", "The paper's cases at the paper's gains", page_cases),
          ("compare_tuned", "Every controller tuned the same way", page_compare_tuned),
          ("excitation", "Exciting references", page_excitation),
          ("throughput", "Throughput: 2-link and n-link loops, CPU and GPU", page_throughput),
          ("realtime", "Real-time control", page_realtime),
          ("robustness", "Robustness", page_robustness),
-         ("tuning", "Gain tuning: gradients against black boxes", page_tuning))
+         ("tuning", "Gain tuning: gradients against black boxes", page_tuning),
+         ("sweeps", "Monte Carlo sweeps", page_sweeps))
 
 
 # --------------------------------------------------------------------------- index, headline
@@ -733,6 +793,23 @@ def headline(heads: dict) -> str:
     ok = sum(1 for r in sweep if r["metrics_written"] and not r["diverged"] and r["back_inside_to_end"])
     rows.append(["one step off the shipped cases (16 variants)", f"{ok} / {len(sweep)} runs finite and inside the bounds at the end",
                  link("robustness")])
+    tun = heads.get("tuning", {})
+    probs = [(stem, lbl) for stem, lbl in (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, 6 variables"),
+                                           ("tuning/case1_high_tune_cpu2_20261217", "Case 1, 16 variables"),
+                                           ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, 71 variables"))
+             if stem in tun and "gradient" in tun[stem]["methods"] and "cma_es" in tun[stem]["methods"]]
+    if probs:
+        rows.append(["held-out cost after tuning at equal budget: gradient / CMA-ES",
+                     "; ".join(f"{lbl}: {num(tun[s]['methods']['gradient'])} / {num(tun[s]['methods']['cma_es'])}"
+                               for s, lbl in probs), link("tuning")])
+    for stem, js in heads.get("sweeps", {}).items():
+        if stem == "throughput":
+            continue
+        s0 = js["controllers_summary"].get("nclptc")
+        if s0:
+            rows.append([f"Case 1 Monte Carlo ({integer(js['rows'])} rollouts of the `[sweep]` table)",
+                         f"{integer(s0['violating'])} violating, P(violation) ≤ {num(s0['violation_probability_upper_95'], 2)} "
+                         f"(95 %)", link("sweeps")])
     return table(["result", "figure", "page"], rows)
 
 

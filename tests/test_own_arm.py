@@ -428,7 +428,7 @@ def _done_when(met, rep, tmp_path):
     assert met["param_error_worst_final"] < 0.05
 
 
-@pytest.mark.slow  # 70 s on the shared 2-core CPU (init 10 s, excite 35 s, run 25 s)
+@pytest.mark.slow
 def test_chain_on_an_unshipped_urdf_arm(tmp_path, capsys):
     """A URDF arm written here (continuous waist, package:// and missing collision meshes):
     init -> excite -> run with 0 violations, IE declared, every base parameter within 5 %
@@ -438,14 +438,15 @@ def test_chain_on_an_unshipped_urdf_arm(tmp_path, capsys):
     _done_when(met, rep, tmp_path)
 
 
-@pytest.mark.slow  # 75 s on the shared 2-core CPU
+@pytest.mark.slow
 def test_chain_on_an_unshipped_mjcf_arm(tmp_path):
     model = _write(tmp_path, "arm_b.xml", ARM_B_MJCF)
     met, rep = _chain(tmp_path, model, iters=60)
     _done_when(met, rep, tmp_path)
 
 
-@pytest.mark.slow  # VP-6242 3 min, Panda 9 min on the shared 2-core CPU
+@pytest.mark.slow
+@pytest.mark.extended
 @pytest.mark.parametrize("name", ["vp6242", "panda"])
 def test_chain_on_the_shipped_n_link_arms(tmp_path, name):
     """The shipped models have no joint ranges or torque limits: init's defaults throughout."""

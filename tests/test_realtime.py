@@ -322,8 +322,7 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     except OSError:
         dma_writable = False
     dma_fds0 = _dma_fds()
-    # spinning the whole period leaves each period's idle time to the prewarm (sleeping, a late
-    # wake-up on a loaded machine can leave it none: the full suite once ran no prewarm at all)
+    # spinning the whole period leaves each period's idle time to the prewarm
     assert main(["realtime", str(cfg_path), "--seconds", "0.2", "--out", str(out), "--warm-us", "auto",
                  "--spin-us", "1000"]) == 0
     lat = json.loads((out / "latency.json").read_text())
@@ -337,7 +336,12 @@ def test_realtime_command_writes_latency_and_metrics(tmp_path):
     else:
         assert hs["applied"]["cpu_dma_latency_us"].startswith("not applied: ")
     assert _dma_fds() == dma_fds0  # the request was released
-    assert lat["warm_us"] == "auto" and 0 < lat["prewarm_calls"] <= 200
+    # how many periods leave the prewarm time depends on the machine's load (on a loaded one
+    # every update can run late, leaving none), so only the accounting is checked here; that
+    # a prewarm changes nothing is test_prewarm_leaves_the_controller_unchanged
+    assert lat["warm_us"] == "auto"
+    calls = lat.get("prewarm_calls", 0)
+    assert 0 <= calls <= 200 and (calls == 0) == ("prewarm_p50_us" not in lat)
     for k in ("response_p50_us", "response_p99_us", "response_p999_us", "response_misses"):
         assert k in lat
     assert lat["response_p99_us"] >= lat["p50_us"]

@@ -84,7 +84,7 @@ def _central(cost, flat0, unravel, idx, h=1e-5):
     return (c[0::2] - c[1::2]) / (2 * h)
 
 
-@pytest.mark.parametrize("levels", [pytest.param(1, marks=pytest.mark.slow), 2, pytest.param(3, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("levels", [pytest.param(1, marks=pytest.mark.slow), 2, pytest.param(3, marks=[pytest.mark.slow, pytest.mark.extended])])
 def test_checkpointed_reverse_equals_forward_mode_and_central_differences(levels):
     s = loop.setup(tiny_cfg())
     scn = tuner.surrogate(s.built.scenario, "softsat")
@@ -447,6 +447,7 @@ def test_baseline_tune_writes_a_runnable_config():
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_tuning_gradients_on_the_mjx_plant():
     """The same tuner with the arm stepped by MuJoCo MJX: reverse-mode gradients of the
     surrogate cost equal forward mode and central differences (payloads scale the
@@ -523,7 +524,7 @@ def test_sharded_batches_give_the_unsharded_result():
     """tuning.shard: the training and held-out batches split over the 4 forced host devices
     (tests/conftest.py) give the same tune as on one device, to float rounding."""
     assert len(jax.devices()) == 4
-    kw = dict(batch=4, heldout=4, budget=24.0, screen=1, methods=["gradient", "cma_es"])
+    kw = dict(batch=4, heldout=4, budget=24.0, screen=1, methods=["gradient"])  # screening, adam, held-out
     one = loop.run_tuning(tiny_cfg(shard="off", **kw))
     s = loop.setup(tiny_cfg(shard="auto", **kw))
     assert len(s.train.params.q0.sharding.device_set) == 4

@@ -1,0 +1,123 @@
+"""Where a CPU step of the batched Case 1 loop goes: the learning law's share.
+
+The closed-form 2-link NCLPTC loop (`make_rollout(batched=True)`, metrics only) at one batch
+size, in one process, with the shipped law and with the options that change the step's
+cost (`learning.refresh = "block"`, the lambda_min monitor off, no learning at all), and
+the plant's solve H^-1 (tau - bias) by `jnp.linalg.solve` (the library's: a batched LAPACK
+call on a CPU) or by an unrolled Cholesky in plain jnp (`--cholesky`, a candidate that is
+not in the library). Every variant is compiled first, then the variants are timed in
+interleaved rounds (the best of `--rounds`), so the ratios compare runs under the same
+machine load. Ratios are against the shipped law with the library's solve.
+
+    python benchmarks/cpu_loop.py --out benchmarks/results/throughput/cpu_loop_case1_cpu2_YYYYMMDD.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from ncptc_jax.app import build
+from ncptc_jax.bench import bench
+from ncptc_jax.models import plants
+from ncptc_jax.sim import rollout
+
+LAW = {  # learning-law settings: (label, overrides)
+    "shipped law": {},
+    "refresh block": {"learning.refresh": "block"},
+    "no monitor": {"learning.monitor": False},
+    "no learning": {"learning.monitor": False, "learning.learn": False},
+}
+
+
+def _cholesky_solve(A, b):
+    """x = A^-1 b for SPD (..., n, n) A by an unrolled Cholesky factorisation (small n)."""
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = A[..., j, j] - sum((L[j][k] * L[j][k] for k in range(j)), 0.0)
+        L[j][j] = jnp.sqrt(s)
+        for i in range(j + 1, n):
+            L[i][j] = (A[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) / L[j][j]
+    y = []
+    for i in range(n):
+        y.append((b[..., i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), 0.0)) / L[i][i]
+    return jnp.stack(x, axis=-1)
+
+
+def _forward_dynamics_with(solve):
+    def fd(arm, theta, q, qd, tau):
+        return solve(arm.mass_matrix(theta, q), tau - arm.bias(theta, q, qd))
+
+    return fd
+
+
+def compiled(over, solve, batch, steps):
+    """The compiled batched rollout of Case 1 with `over` and the plant's solve `solve`
+    (None: the library's)."""
+    saved = plants.forward_dynamics
+    if solve is not None:
+        plants.forward_dynamics = _forward_dynamics_with(solve)  # looked up when traced
+    try:
+        cfg = bench.bench_config("case1_regulation", steps, **{"plant.kind": "closed_form", **over})
+        b = build.build(cfg)
+        p = rollout.batch_params(b.params, batch)
+        t0 = time.perf_counter()
+        f = rollout.make_rollout(b.scenario, batched=True).lower(p).compile()
+        return f, p, time.perf_counter() - t0
+    finally:
+        plants.forward_dynamics = saved
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", default="out/cpu_loop.json")
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--steps", type=int, default=500)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--cholesky", action="store_true", help="also every variant with the unrolled Cholesky solve")
+    a = ap.parse_args(argv)
+    variants = {}
+    solves = (("jnp.linalg.solve", None),) + ((("unrolled Cholesky", _cholesky_solve),) if a.cholesky else ())
+    for solve_name, solve in solves:
+        for law, over in LAW.items():
+            f, p, c = compiled(over, solve, a.batch, a.steps)
+            jax.block_until_ready(f(p))  # the first call
+            variants[(solve_name, law)] = {"f": f, "p": p, "compile_s": c, "runs": []}
+            print(f"  compiled {solve_name}, {law} ({c:.1f} s)", flush=True)
+    for _ in range(a.rounds):
+        for v in variants.values():
+            t0 = time.perf_counter()
+            jax.block_until_ready(v["f"](v["p"]))
+            v["runs"].append(time.perf_counter() - t0)
+    base = min(variants[("jnp.linalg.solve", "shipped law")]["runs"])
+    rows = []
+    for (solve_name, law), v in variants.items():
+        t = min(v["runs"])
+        rows.append({"solve": solve_name, "law": law, "overrides": LAW[law], "batch": a.batch, "steps": a.steps,
+                     "run_s": t, "runs_s": v["runs"], "compile_s": v["compile_s"],
+                     "env_steps_per_s": a.batch * a.steps / t, "speedup": base / t})
+        print(f"  {solve_name:17s} {law:14s} {a.batch * a.steps / t:10.4g} env-steps/s  x{base / t:.2f}", flush=True)
+    res = {"command": "python benchmarks/cpu_loop.py " + " ".join(argv or []), "host": platform.node(),
+           "device": str(jax.devices()[0].device_kind), "devices": len(jax.devices()), "jax": jax.__version__,
+           "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
+           "rows": rows}
+    from ncptc_jax.app.io import atomic_write_json
+
+    atomic_write_json(Path(a.out), res)
+    print(f"-> {a.out}")
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])
