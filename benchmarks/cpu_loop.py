@@ -14,7 +14,6 @@ machine load. Ratios are against the shipped law with the library's solve.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import subprocess
 import time

@@ -45,7 +45,7 @@ def _overrides(pairs):
     return out
 
 
-def gains_overrides(path_method: str, per_joint_gamma: bool) -> dict:
+def gains_overrides(path_method: str) -> dict:
     """Config overrides that make a method's tuned gains (tuning.json) the configured ones."""
     path, method = path_method.rsplit(":", 1)
     g = json.loads(Path(path).read_text())["methods"][method]["gains"]
@@ -58,7 +58,7 @@ def measure(cfg_path, base, point, hs):
     ov = dict(base)
     gam = None
     if point != "u0":
-        ov.update(gains_overrides(point, True))
+        ov.update(gains_overrides(point))
         gam = ov.pop("_gamma")
     raw_gamma = config.load(cfg_path, base)["learning"]["Gamma"]
     if gam is not None:

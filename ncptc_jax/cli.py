@@ -65,6 +65,10 @@ def _nominal_line(cfg):
 def cmd_run(args):
     if args.controller is not None:
         _check_controllers([args.controller])
+    if args.row is not None and args.from_sweep is None:
+        from ncptc_jax.app.config import ConfigError
+
+        raise ConfigError("--row", "needs --from-sweep DIR (the sweep whose rollout to rerun)")
     cfg = _load(args.config)
     _nominal_line(cfg)
     from ncptc_jax.app import api
@@ -77,6 +81,7 @@ def cmd_run(args):
     if args.from_sweep is not None:  # rollout --row of a sweep, alone (its metrics are the row's)
         from ncptc_jax.app.sweep import replay
 
+        args.row = 0 if args.row is None else args.row
         b, traj, wall = replay(cfg, name, args.from_sweep, args.row)
     else:
         b, traj, wall = api.simulate(cfg, name)
@@ -383,7 +388,7 @@ def main(argv=None):
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--from-sweep", metavar="DIR", default=None,
                    help="rerun rollout --row of the sweep in DIR alone (same inputs; its metrics are the row's)")
-    p.add_argument("--row", type=int, default=0, help="--from-sweep: the rollout's index")
+    p.add_argument("--row", type=int, default=None, help="--from-sweep: the rollout's index (default 0)")
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("compare", parents=[common], help="run every controller on a case")
     p.add_argument("config")

@@ -1,14 +1,12 @@
 """`ncptc sweep` (app/sweep.py, sim/sweep.py, app/sweep_io.py): the confidence bound, the
 [sweep] config errors, reproducible row inputs, the nominal-model mismatch, the streaming
 settling time, resumption, replay of a row, and two processes against one."""
-import copy
 import json
 import math
 import os
 import socket
 import subprocess
 import sys
-import tomllib
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +19,6 @@ from ncptc_jax.app import sweep as app_sweep
 from ncptc_jax.app import sweep_io
 from ncptc_jax.app.config import ConfigError, load, validate
 from ncptc_jax.app.io import to_toml
-from ncptc_jax.controllers import registry
 from ncptc_jax.sim import metrics, rollout
 from ncptc_jax.sim import sweep as sim_sweep
 
@@ -303,9 +300,14 @@ def test_two_processes_give_the_same_table_as_one(tmp_path):
     env.pop("JAX_ENABLE_X64", None)
     cmd = [sys.executable, "-m", "ncptc_jax.cli", "sweep", str(path), "--n", "10", "--chunk", "4", "--out", str(two),
            "--no-progress", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
-    procs = [subprocess.Popen(cmd + ["--process-id", str(i)], env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.STDOUT, text=True) for i in range(2)]
-    outs = [p.communicate(timeout=900)[0] for p in procs]
+    logs = [tmp_path / f"process{i}.log" for i in range(2)]  # files: neither can block on a full pipe
+    procs = []
+    for i in range(2):
+        with open(logs[i], "w") as f:
+            procs.append(subprocess.Popen(cmd + ["--process-id", str(i)], env=env, stdout=f, stderr=subprocess.STDOUT))
+    for p in procs:
+        p.wait(timeout=900)
+    outs = [f.read_text() for f in logs]
     assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-3000:] for o in outs)
     files = sweep_io.table_files(two)
     assert [f.name for f in files] == ["rollouts-0.parquet", "rollouts-1.parquet"]

@@ -523,7 +523,8 @@ def test_tuned_config_of_a_config_with_scalar_per_joint_fields(tmp_path):
 def test_sharded_batches_give_the_unsharded_result():
     """tuning.shard: the training and held-out batches split over the 4 forced host devices
     (tests/conftest.py) give the same tune as on one device, to float rounding."""
-    assert len(jax.devices()) == 4
+    if len(jax.local_devices()) != 4:
+        pytest.skip("needs the 4 forced host devices of tests/conftest.py (XLA_FLAGS was set otherwise)")
     kw = dict(batch=4, heldout=4, budget=24.0, screen=1, methods=["gradient"])  # screening, adam, held-out
     one = loop.run_tuning(tiny_cfg(shard="off", **kw))
     s = loop.setup(tiny_cfg(shard="auto", **kw))

@@ -155,8 +155,8 @@ COMMON: dict[str, dict[str, tuple]] = {
         # CMA-ES's initial sigma)
         "sigma": ("float", 0.7, POS),
         "blackbox_chunk": ("int", 1, _rng(1, 1 << 16)), "per_joint": ("bool", False, None),
-        # the training and held-out batches split over every device (of every process under
-        # jax.distributed): 'auto' where more than one device divides both batch sizes
+        # the training and held-out batches split over every local device: 'auto' where
+        # more than one device divides both batch sizes (tune/loop.py: shard_devices)
         "shard": ("str", "auto", ("auto", "on", "off")),
         # NCLPTC's Gamma: 'scalar' one multiplier, 'diagonal' one per estimated parameter
         "gamma": ("str", "scalar", ("scalar", "diagonal")),

@@ -270,8 +270,8 @@ def _device_batch(sw_value: int) -> int:
     """sweep.device_batch in effect: as configured, or (0) 64 on CPU, no limit elsewhere.
     jaxlib 0.10's batched LAPACK kernels (eigh, LU) fan a large batch out over XLA's CPU
     thread pool and wait on it from a worker of that pool: with several host devices
-    running at once every worker can end up waiting (a deadlock, seen at 128 rollouts
-    per device on a 2-core CPU); 64 keeps each call below that."""
+    running at once every worker can end up waiting (a deadlock); 64 rollouts per call
+    stay below the size at which it appeared."""
     import jax
 
     if sw_value:
@@ -331,6 +331,9 @@ def run_sweep(cfg, out, n: int | None = None, chunk: int | None = None, seed: in
             if old.get(k) != man[k]:
                 raise ConfigError("--resume", f"{k} = {man[k]!r} differs from the sweep in {out} ({old.get(k)!r}); "
                                   "rerun with the same config and flags, or without --resume")
+    elif resume and any((out / "parts").glob("*.parquet")):
+        raise ConfigError("--resume", f"{out} holds part files but no sweep.json: not a sweep this command can "
+                          "continue; rerun without --resume")
     elif not resume:
         sweep_io.clear(out, pid)
     _barrier("ncptc-sweep-cleared")

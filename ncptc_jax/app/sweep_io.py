@@ -115,14 +115,16 @@ def done_chunks(out, controllers, chunks: int, process: int) -> np.ndarray:
 
 
 def clear(out, process: int) -> None:
-    """Remove this process's part and table files (a new sweep in an old folder); process 0
-    also the summary and figures."""
+    """Remove what a sweep in this folder left (a new sweep in an old folder): this
+    process's part and table files; process 0 also every process's part and table files
+    (an earlier sweep may have had more processes), the summary and the figures."""
     out = Path(out)
-    for p in (out / "parts").glob(f"*-p{process:03d}.parquet"):
+    pat = "*.parquet" if process == 0 else f"*-p{process:03d}.parquet"
+    for p in (out / "parts").glob(pat):
         p.unlink()
-    names = [f"rollouts-{process}.parquet"] + (["rollouts.parquet", "summary.json"] if process == 0 else [])
-    for name in names:
-        (out / name).unlink(missing_ok=True)
+    tables = list(out.glob("rollouts*.parquet")) if process == 0 else [out / f"rollouts-{process}.parquet"]
+    for p in tables + ([out / "summary.json"] + list((out / "figures").glob("*.png")) if process == 0 else []):
+        p.unlink(missing_ok=True)
 
 
 def table_path(out, process: int, processes: int) -> Path:

@@ -2,8 +2,8 @@
 RolloutParams, and the chunked run sharded over a device mesh. Pure functions of arrays;
 files, resumption and processes are the app layer's (app/sweep.py).
 
-    spec = Spec.from_config(cfg["sweep"], n, m, m_total, dtype)     # static
-    base = Base(params, theta, scale, deg)                          # traced, replicated
+    spec = Spec.from_config(cfg["sweep"], n, m, m_total, controller)  # static
+    base = Base(params, theta, scale, deg, theta_hat0_scale)         # traced, replicated
     f = chunk_runner(scn, spec, mesh, device_batch)                 # jitted, one per structure
     inputs, metrics, theta_hat = f(base, root_key, idx)             # idx (B,) sharded
 

@@ -33,12 +33,10 @@ config's rule (it reproduces that config's Lambda). H_ii is the inertia joint i 
 the other joints held, which is what the other joints' own feedback does. The alternative,
 0.5 / diag(H^-1) (the Panda config's; 1 / (H^-1)_ii is the inertia with the other joints
 free, the Schur complement of H, computed here with `mj_solveM` and reported), is 3-4x
-smaller on distal joints strongly coupled to their neighbours: on the shipped 3-joint URDF
-arm it let the elbow leave its bound within 0.1 s (369 violating steps), while the arm
-started at rest caught the optimised reference's initial speed (up to excite.qd_max);
-0.8 diag H kept it inside (margin 0.47), and on the Panda it kept every joint inside over
-the first second as the shipped Lambda does (margin 0.498; exploratory runs, not kept). The
-comment reports the largest eigenvalue of Lambda H^-1, the coupled rate of the feedback per
+smaller on distal joints strongly coupled to their neighbours, too weak a feedback for an
+arm that starts at rest and must catch the optimised reference's initial speed (up to
+excite.qd_max): on the shipped 3-joint URDF arm it let the elbow leave its bound, where
+0.8 diag H kept it inside (docs/own-arm.md has the runs). The comment reports the largest eigenvalue of Lambda H^-1, the coupled rate of the feedback per
 unit kappa (docs/method.md §12.1, §12.3).
 
 PPF band: chi0 = 0.2 rad, chi_inf = 0.05 rad (0.02 m, 0.005 m for slides), l = 1.5,
@@ -49,10 +47,9 @@ NCLPTC's gains (k, mu, lam, T_s, T_c, eta, k0, kappa_cap) are those of both ship
 configs: they are rates and times, the arm's inertia enters through Lambda. Learning: the
 shipped n-link settings (Gamma 0.8 with nominal-squared scaling, window t_d = T_e = 2 s,
 20 blocks, implicit step, symmetric box of 10) with c_eps = 1e10 instead of 1e9 (the least
-excited direction converges at a rate proportional to c_eps lambda_min(Theta_bar)^2; on the
-unshipped MJCF test arm of tests/test_own_arm.py 1e9 left link_a.Ixz 8.6 % off at 4 s,
-still converging, and 1e10 had every base parameter within 5 % from 1.9 s; exploratory
-runs, not kept), `refresh = "block"` above 32
+excited direction converges at a rate proportional to c_eps lambda_min(Theta_bar)^2, and an
+optimised reference leaves that direction weakly excited on n-link arms; docs/own-arm.md
+has the run behind the factor 10), `refresh = "block"` above 32
 base parameters (the per-step eigendecomposition then dominates the control step). run:
 dt = 1 ms, float64 (identifying every base parameter of an n-link arm needs it,
 docs/identification.md), horizon T_f + 0.2 s with T_f = T_s + T_c + T_e = 3.8 s, so the
@@ -131,8 +128,7 @@ EXCITE = {"harmonics": 6, "base_freq": 0.5, "iters": 300}
 BLOCK_REFRESH_ABOVE = 32  # base parameters
 EPS_NOTE = ("RULE: the shipped 1e9 x 10. The least excited direction converges at a rate proportional to "
             "c_eps lambda_min(Theta_bar)^2 (docs/method.md §12.9-12.10), and an optimised reference leaves "
-            "lambda_min / mean at 1e-5 to 1e-7 on n-link arms; on a 3-joint test arm 1e9 left a product of "
-            "inertia at 8.6 % at 4 s, still converging, where 1e10 had every parameter within 5 % from 1.9 s")
+            "that direction weakly excited on n-link arms (docs/own-arm.md)")
 
 
 def _sig(x, digits=6):
@@ -295,7 +291,7 @@ def _scale(row, amps, freqs):
 
 
 def _reference(task, rows, base_freq):
-    """([reference] fields, comment, peaks note)."""
+    """([reference] fields, comment)."""
     n = len(rows)
     offset = _vals([r["offset"] for r in rows])
     if task == "regulation":
@@ -450,8 +446,8 @@ def _header(c, command):
         "with the figures it used), DEFAULT (the model states nothing: the stated default), SHIPPED (the value of the "
         "shipped n-link configs, configs/vp6242_tracking.toml and configs/panda_tracking.toml, where it does not "
         "depend on the arm). Change any of them by hand; `ncptc validate` checks the result.",
-        f"Next: ncptc excite {c['out'].name} --out out/excite, then ncptc run out/excite/excited.toml --out out/run "
-        f"(or ncptc run {c['out'].name} directly).",
+        f"Next: ncptc excite {c['out']} --out out/excite, then ncptc run out/excite/excited.toml --out out/run "
+        f"(or ncptc run {c['out']} directly).",
     ]
     for w in c["notes"]:
         lines.append(f"warning: {w}")

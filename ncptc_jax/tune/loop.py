@@ -100,10 +100,12 @@ def setup(cfg, name: str | None = None) -> Setup:
 
 
 def shard_devices(mode, *sizes):
-    """The devices the batches are split over: every device of the (global) mesh, for
-    tuning.shard = 'auto' when there is more than one and they divide every batch size
-    (else none), for 'on' always (ConfigError if they do not divide); none for 'off'."""
-    devs = jax.devices()  # all processes' devices under jax.distributed, else the local ones
+    """The devices the batches are split over: every local device, for tuning.shard =
+    'auto' when there is more than one and they divide every batch size (else none), for
+    'on' always (ConfigError if they do not divide); none for 'off'. Local: the tuner
+    reads its costs and per-rollout metrics back on the host, which an array split over
+    several processes does not allow."""
+    devs = jax.local_devices()
     if mode == "off" or (mode == "auto" and (len(devs) < 2 or any(n % len(devs) for n in sizes))):
         return None
     bad = [n for n in sizes if n % len(devs)]
@@ -114,9 +116,8 @@ def shard_devices(mode, *sizes):
 
 
 def shard(batch: tuner.Batch, devices) -> tuner.Batch:
-    """The batch with its leading axis split over `devices` (one mesh axis 'batch'). Every
-    process holds the whole batch (it is drawn from the seed), so each device's block is
-    cut from it; this also works for devices of other processes (jax.distributed)."""
+    """The batch with its leading axis split over `devices` (one mesh axis 'batch'), each
+    device's block cut from the whole batch (drawn from the seed)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     mesh = Mesh(np.asarray(devices), ("batch",))
