@@ -576,7 +576,7 @@ def page_tuning(pg: Page) -> dict:
                          f"{prob['auto']['mode']}, depth {prob['auto']['levels']}"])
         pg.add("## The cost of one gradient", f"{pg.host_date(rel)}. Each figure is the time of one gradient of "
                "the training batch over the time of the forward rollouts of the same batch, both compiled, "
-               "in one process (the shortest of several calls).",
+               "in one process (the median of three calls after compilation).",
                table(["problem", "variables", "steps", "batch", "forward mode", "reverse", "reverse, depth 2",
                       "reverse, depth 3", "`grad_mode = \"auto\"` picks"], rows))
         heads["gradient_cost"] = {n: p["timings"] for n, p in js["problems"].items()}
@@ -657,7 +657,9 @@ def page_tuning(pg: Page) -> dict:
         for pt in js["points"]:
             hs = list(pt["trend"])
             for h in hs:
-                rows.append([f"`{pt['point']}`", integer(pt["variables"]), num(pt["train_cost"]), h,
+                label = ("the configured gains" if pt["point"] == "u0" else
+                         f"{METHOD_NAMES.get(pt['point'].rsplit(':', 1)[1], pt['point'])}'s selected gains")
+                rows.append([label, integer(pt["variables"]), num(pt["train_cost"]), h,
                              num(pt["surrogate"][h]["cosine"], 3), num(pt["surrogate"][h]["norm_ratio"], 2),
                              num(pt["exact"][h]["cosine"], 3), num(pt["exact"][h]["norm_ratio"], 2)])
         pg.add("## Where the gradients point",
