@@ -718,14 +718,17 @@ def page_sweeps(pg: Page) -> dict:
         js = pg.json(rel)
         r = js["ratio"]
         pg.add("## Throughput on the CPU",
-               f"`{pg.manifest[rel]['command']}`; {pg.host_date(rel)}. The sweep's env-steps/s against the bare "
-               f"batched rollout's at the same batch, alternated in one process: ratio {num(r['ratio'], 3)} "
-               f"(sweep {num(r['sweep_env_steps_per_s'])}, bare {num(r['bare_env_steps_per_s'])} env-steps/s, "
-               f"chunk {integer(r['chunk'])}).",
+               f"`{pg.manifest[rel]['command']}`; {pg.host_date(rel)}. Case 1 rollouts of "
+               f"{num(js['horizon_s'], 3)} s, {integer(js['n'])} per timed sweep, each measurement in its own "
+               f"process(es). The sweep's env-steps/s (sampling, the sharded chunks, the part files, the "
+               f"table, the summary) over the bare batched rollout's at the same batch "
+               f"({integer(r['batch'])} over {integer(r['devices'])} host devices), alternated "
+               f"{integer(r['rounds'])} times in one process, medians: {num(r['sweep_median'])} / "
+               f"{num(r['bare_median'])} = **{num(r['ratio'], 3)}**.",
                table(["chunk", "rollouts/s", "env-steps/s"],
                      [[integer(c["chunk"]), num(c["rollouts_per_s"]), num(c["env_steps_per_s"])] for c in js["chunk_scan"]]),
-               table(["processes × devices", "rollouts/s", "env-steps/s"],
-                     [[f"{c['processes']} × {c['devices']}", num(c["rollouts_per_s"]), num(c["env_steps_per_s"])]
+               table(["processes × devices each", "rollouts/s", "env-steps/s"],
+                     [[f"{c['processes']} × {c['local_devices']}", num(c["rollouts_per_s"]), num(c["env_steps_per_s"])]
                       for c in js["processes"]]))
         heads["throughput"] = js
     return heads
