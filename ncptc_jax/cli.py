@@ -414,7 +414,8 @@ def main(argv=None):
     p.add_argument("--warm-us", default="0",
                    help="run the step once on a scratch state this long before each period, keeping it in the "
                         "CPU's caches: a number [us] is a fixed lead, 'auto' follows the prewarm's own time so "
-                        "that it ends 30 us before the period; 0 (default): off; at most --spin-us "
+                        "that it ends a fixed margin (realtime.loop.AUTO_MARGIN_S) before the period; 0 (default): "
+                        "off; at most --spin-us "
                         "(realtime.RealTimeController.prewarm, realtime.run_loop)")
     p.add_argument("--cpu-dma-latency-us", type=int, default=0,
                    help="PM QoS request held for the loop (/dev/cpu_dma_latency): CPUs skip idle states slower to "

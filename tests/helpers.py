@@ -39,3 +39,21 @@ def stub_trajectory(t, theta_hat, n=2):
                           min_margin=0.1, ise=np.zeros(n), iae=np.zeros(n), ie_time=0.2, tau_peak=np.zeros(n),
                           tau_tv=np.zeros(n), effort=np.zeros(n), last_violation=-math.inf, inside_now=True)
     return SimpleNamespace(record=rec, metrics=met)
+
+
+def mujoco_reference(xml, q, qd, acc):
+    """MuJoCo's C engine at one state, contacts and constraints off (as every plant of the
+    library): (mj_inverse torques, mj_fullM mass matrix, bias = mj_rne + damping qd)."""
+    import mujoco
+    import numpy as np
+
+    m = mujoco.MjModel.from_xml_string(xml)
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
+    mujoco.mj_inverse(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    rne = np.zeros(m.nv)
+    mujoco.mj_rne(m, d, 0, rne)
+    return d.qfrc_inverse.copy(), M, rne + m.dof_damping * qd

@@ -7,6 +7,7 @@ import pytest
 
 from ncptc_jax.models import arm
 from ncptc_jax.laws import learning
+from helpers import mujoco_reference
 
 MODELS = ["two_link", "vp6242", "panda"]
 TOL = 1e-9
@@ -136,16 +137,6 @@ TREE_XML = """<mujoco><option gravity="0.3 -0.2 -9.81"/><worldbody>
 </body></worldbody></mujoco>"""
 
 
-def _mujoco_reference(xml, q, qd, acc):
-    m = mujoco.MjModel.from_xml_string(xml)
-    d = mujoco.MjData(m)
-    d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
-    mujoco.mj_inverse(m, d)
-    M = np.zeros((m.nv, m.nv))
-    mujoco.mj_fullM(m, d, M)
-    rne = np.zeros(m.nv)
-    mujoco.mj_rne(m, d, 0, rne)
-    return d.qfrc_inverse.copy(), M, rne + m.dof_damping * qd
 
 
 @pytest.mark.parametrize("source", [*MODELS, TREE_XML, SLIDER_XML])
@@ -164,7 +155,7 @@ def test_recursive_dynamics_against_mujoco_c(source):
     th = jnp.asarray(a.theta_base)
     for _ in range(12):
         q, qd, v, acc = (rng.uniform(-2, 2, a.n) for _ in range(4))
-        tau, M, bias = _mujoco_reference(a.xml, q, qd, acc)
+        tau, M, bias = mujoco_reference(a.xml, q, qd, acc)
         Q, QD, V, ACC = (jnp.asarray(x) for x in (q, qd, v, acc))
         np.testing.assert_allclose(fY(Q, QD, QD, ACC) @ a.theta_full, tau, atol=1e-10)
         np.testing.assert_allclose(fYb(Q, QD, QD, ACC) @ th, tau, atol=1e-10)  # base parameters
@@ -190,7 +181,7 @@ def test_tree_model_base_parameters_and_float32():
     rng = np.random.default_rng(12)
     for _ in range(4):
         q, qd, acc = (rng.uniform(-1.5, 1.5, a.n) for _ in range(3))
-        tau, _, _ = _mujoco_reference(a.xml, q, qd, acc)
+        tau, _, _ = mujoco_reference(a.xml, q, qd, acc)
         Y32 = a.regressor(*(jnp.asarray(x, jnp.float32) for x in (q, qd, qd, acc)))
         assert Y32.dtype == jnp.float32
         np.testing.assert_allclose(np.asarray(Y32, float) @ a.theta_base, tau, rtol=2e-4, atol=2e-4)

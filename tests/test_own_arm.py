@@ -16,6 +16,7 @@ from ncptc_jax.app import config
 from ncptc_jax.cli import main
 from ncptc_jax.models import arm, inspection, urdf
 from ncptc_jax.tune import excite
+from helpers import mujoco_reference
 
 ROOT = Path(__file__).resolve().parents[1]
 URDF_PATH = ROOT / "ncptc_jax" / "models" / "three_link.urdf"
@@ -78,19 +79,6 @@ def three_link_mjcf() -> str:
 </mujoco>"""
 
 
-def _mj_reference(xml, q, qd, acc):
-    """mj_inverse's torque, mj_fullM's H, mj_rne's bias (+ damping), with contacts and
-    constraints off as in the plants (the joint limits would add constraint forces)."""
-    m = mujoco.MjModel.from_xml_string(xml)
-    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
-    d = mujoco.MjData(m)
-    d.qpos[:], d.qvel[:], d.qacc[:] = q, qd, acc
-    mujoco.mj_inverse(m, d)
-    M = np.zeros((m.nv, m.nv))
-    mujoco.mj_fullM(m, d, M)
-    rne = np.zeros(m.nv)
-    mujoco.mj_rne(m, d, 0, rne)
-    return d.qfrc_inverse.copy(), M, rne + m.dof_damping * qd
 
 
 def test_urdf_and_mjcf_forms_of_the_same_arm_give_the_same_base_regressor_and_torques():
@@ -109,8 +97,8 @@ def test_urdf_and_mjcf_forms_of_the_same_arm_give_the_same_base_regressor_and_to
         q, qd, v, acc = (rng.uniform(-2, 2, 3) for _ in range(4))
         args = tuple(jnp.asarray(x) for x in (q, qd, v, acc))
         np.testing.assert_allclose(fu(*args), fm(*args), atol=1e-10)
-        tau_u, M_u, _ = _mj_reference(a_u.xml, q, qd, acc)
-        tau_m, M_m, _ = _mj_reference(a_m.xml, q, qd, acc)
+        tau_u, M_u, _ = mujoco_reference(a_u.xml, q, qd, acc)
+        tau_m, M_m, _ = mujoco_reference(a_m.xml, q, qd, acc)
         np.testing.assert_allclose(tau_u, tau_m, atol=1e-10)
         np.testing.assert_allclose(M_u, M_m, atol=1e-12)
 
@@ -126,7 +114,7 @@ def test_urdf_arm_dynamics_against_mujoco_c():
     rng = np.random.default_rng(11)
     for _ in range(10):
         q, qd, v, acc = (rng.uniform(-2, 2, a.n) for _ in range(4))
-        tau, M, bias = _mj_reference(a.xml, q, qd, acc)
+        tau, M, bias = mujoco_reference(a.xml, q, qd, acc)
         Q, QD, V, ACC = (jnp.asarray(x) for x in (q, qd, v, acc))
         np.testing.assert_allclose(fY(Q, QD, QD, ACC) @ a.theta_full, tau, atol=1e-10)
         np.testing.assert_allclose(fYb(Q, QD, QD, ACC) @ th, tau, atol=1e-10)

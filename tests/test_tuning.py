@@ -521,14 +521,14 @@ def test_tuned_config_of_a_config_with_scalar_per_joint_fields(tmp_path):
 
 
 def test_sharded_batches_give_the_unsharded_result():
-    """tuning.shard: the training and held-out batches split over the 4 forced host devices
-    (tests/conftest.py) give the same tune as on one device, to float rounding."""
-    if len(jax.local_devices()) != 4:
-        pytest.skip("needs the 4 forced host devices of tests/conftest.py (XLA_FLAGS was set otherwise)")
-    kw = dict(batch=4, heldout=4, budget=24.0, screen=1, methods=["gradient"])  # screening, adam, held-out
+    """tuning.shard: the training and held-out batches split over every local device (4
+    forced host devices, tests/conftest.py) give the same tune as on one, to float rounding."""
+    D = len(jax.local_devices())
+    assert D >= 2, "tests/conftest.py forces 4 host devices unless XLA_FLAGS is set otherwise"
+    kw = dict(batch=D, heldout=D, budget=24.0, screen=1, methods=["gradient"])  # screening, adam, held-out
     one = loop.run_tuning(tiny_cfg(shard="off", **kw))
     s = loop.setup(tiny_cfg(shard="auto", **kw))
-    assert len(s.train.params.q0.sharding.device_set) == 4
+    assert len(s.train.params.q0.sharding.device_set) == D
     many = loop.run_tuning(tiny_cfg(shard="auto", **kw))
     for m in one["methods"]:
         a, b = one["methods"][m], many["methods"][m]
