@@ -2,7 +2,9 @@
 
 The closed-form 2-link NCLPTC loop (`make_rollout(batched=True)`, metrics only) at one batch
 size, in one process, with the shipped law and with the options that change the step's
-cost (`learning.refresh = "block"`, the lambda_min monitor off, no learning at all), and
+cost (`learning.refresh = "block"`, the learning step's eigensolver `learning.eigh =
+"jacobi"`: fused Jacobi sweeps over the batch instead of one LAPACK call per matrix, the
+lambda_min monitor off, no learning at all), and
 the plant's solve H^-1 (tau - bias) by `jnp.linalg.solve` (the library's: a batched LAPACK
 call on a CPU) or by an unrolled Cholesky in plain jnp (`--cholesky`, a candidate that is
 not in the library). Every variant is compiled first, then the variants are timed in
@@ -31,6 +33,8 @@ LAW = {  # learning-law settings: (label, overrides)
     "shipped law": {},
     "refresh block": {"learning.refresh": "block"},
     "no monitor": {"learning.monitor": False},
+    "jacobi step solver": {"learning.eigh": "jacobi"},
+    "block + jacobi": {"learning.refresh": "block", "learning.eigh": "jacobi"},
     "no learning": {"learning.monitor": False, "learning.learn": False},
 }
 
