@@ -7,21 +7,44 @@ cost (`learning.refresh = "block"`, the learning step's eigensolver `learning.ei
 lambda_min monitor off, no learning at all), and
 the plant's solve H^-1 (tau - bias) by `jnp.linalg.solve` (the library's: a batched LAPACK
 call on a CPU) or by an unrolled Cholesky in plain jnp (`--cholesky`, a candidate that is
-not in the library). Every variant is compiled first, then the variants are timed in
+not in the library, for the laws of `--shard-laws`). The process splits the host into
+`--host-devices` JAX devices (XLA_FLAGS, as `ncptc sweep --host-devices` does): every
+variant runs as one vmapped batch on one of them, and the laws of `--shard-laws` also
+`--sub-batches` rollouts at a time (`make_rollout(sub_batch=S)`: lax.map over vmapped
+groups) on one device and on all of them (`devices=`: shard_map, each device running its
+share S at a time). Every variant is compiled first, then the variants are timed in
 interleaved rounds (the best of `--rounds`), so the ratios compare runs under the same
-machine load. Ratios are against the shipped law with the library's solve.
+machine load. Ratios are against the shipped law, one vmapped batch on one device, with
+the library's solve.
 
-    python benchmarks/cpu_loop.py --out benchmarks/results/throughput/cpu_loop_case1_cpu2_YYYYMMDD.json
+    python benchmarks/cpu_loop.py --cholesky --out benchmarks/results/throughput/cpu_loop_case1_cpu2_YYYYMMDD.json
 """
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 
-import jax
+
+def _host_devices(argv) -> int:
+    for i, a in enumerate(argv):
+        if a == "--host-devices" and i + 1 < len(argv):
+            return int(argv[i + 1])
+        if a.startswith("--host-devices="):
+            return int(a.split("=", 1)[1])
+    return 2
+
+
+if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    # the device count is fixed when JAX starts: set it before the import
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count="
+                               f"{_host_devices(sys.argv[1:])}").strip()
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 
 from ncptc_jax.app import build
@@ -64,9 +87,10 @@ def _forward_dynamics_with(solve):
     return fd
 
 
-def compiled(over, solve, batch, steps):
+def compiled(over, solve, batch, steps, devices=1, sub_batch=0):
     """The compiled batched rollout of Case 1 with `over` and the plant's solve `solve`
-    (None: the library's)."""
+    (None: the library's), sub_batch rollouts at a time (0: one vmapped batch), on one
+    device or shard-mapped over the first `devices`."""
     saved = plants.forward_dynamics
     if solve is not None:
         plants.forward_dynamics = _forward_dynamics_with(solve)  # looked up when traced
@@ -74,8 +98,11 @@ def compiled(over, solve, batch, steps):
         cfg = bench.bench_config("case1_regulation", steps, **{"plant.kind": "closed_form", **over})
         b = build.build(cfg)
         p = rollout.batch_params(b.params, batch)
+        devs = tuple(jax.devices()[:devices]) if devices > 1 else None
+        if devs:
+            p = rollout.shard_batch(p, devs)
         t0 = time.perf_counter()
-        f = rollout.make_rollout(b.scenario, batched=True).lower(p).compile()
+        f = rollout.make_rollout(b.scenario, batched=True, sub_batch=sub_batch, devices=devs).lower(p).compile()
         return f, p, time.perf_counter() - t0
     finally:
         plants.forward_dynamics = saved
@@ -87,31 +114,48 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--cholesky", action="store_true", help="also every variant with the unrolled Cholesky solve")
+    ap.add_argument("--cholesky", action="store_true",
+                    help="also the laws of --shard-laws with the unrolled Cholesky solve (one device)")
+    ap.add_argument("--host-devices", type=int, default=2, help="JAX devices the host is split into (read before JAX starts)")
+    ap.add_argument("--shard-laws", default="shipped law,refresh block",
+                    help="comma-separated laws also run in sub-batches, on one device and on every host device")
+    ap.add_argument("--sub-batches", default="16,64",
+                    help="comma-separated sub-batch sizes (at most 64 with several host devices: jaxlib 0.10's "
+                         "batched LAPACK kernels deadlock above, docs/performance.md)")
     a = ap.parse_args(argv)
+    ndev = len(jax.devices())
+    shard_laws = [x for x in a.shard_laws.split(",") if x]
+    subs = [int(x) for x in a.sub_batches.split(",") if x]
+    plan = [("jnp.linalg.solve", law, 1, 0) for law in LAW]
+    for law in shard_laws:
+        for S in subs:
+            plan += [("jnp.linalg.solve", law, 1, S)] + ([("jnp.linalg.solve", law, ndev, S)] if ndev > 1 else [])
+    if a.cholesky:
+        plan += [("unrolled Cholesky", law, 1, 0) for law in shard_laws]
     variants = {}
-    solves = (("jnp.linalg.solve", None),) + ((("unrolled Cholesky", _cholesky_solve),) if a.cholesky else ())
-    for solve_name, solve in solves:
-        for law, over in LAW.items():
-            f, p, c = compiled(over, solve, a.batch, a.steps)
-            jax.block_until_ready(f(p))  # the first call
-            variants[(solve_name, law)] = {"f": f, "p": p, "compile_s": c, "runs": []}
-            print(f"  compiled {solve_name}, {law} ({c:.1f} s)", flush=True)
+    for solve_name, law, d, S in plan:
+        solve = _cholesky_solve if solve_name == "unrolled Cholesky" else None
+        f, p, c = compiled(LAW[law], solve, a.batch, a.steps, d, S)
+        jax.block_until_ready(f(p))  # the first call
+        variants[(solve_name, law, d, S)] = {"f": f, "p": p, "compile_s": c, "runs": []}
+        print(f"  compiled {solve_name}, {law}, {d} device(s), sub-batch {S or a.batch} ({c:.1f} s)", flush=True)
     for _ in range(a.rounds):
         for v in variants.values():
             t0 = time.perf_counter()
             jax.block_until_ready(v["f"](v["p"]))
             v["runs"].append(time.perf_counter() - t0)
-    base = min(variants[("jnp.linalg.solve", "shipped law")]["runs"])
+    base = min(variants[("jnp.linalg.solve", "shipped law", 1, 0)]["runs"])
     rows = []
-    for (solve_name, law), v in variants.items():
+    for (solve_name, law, d, S), v in variants.items():
         t = min(v["runs"])
-        rows.append({"solve": solve_name, "law": law, "overrides": LAW[law], "batch": a.batch, "steps": a.steps,
-                     "run_s": t, "runs_s": v["runs"], "compile_s": v["compile_s"],
+        rows.append({"solve": solve_name, "law": law, "overrides": LAW[law], "devices": d, "sub_batch": S,
+                     "batch": a.batch,
+                     "steps": a.steps, "run_s": t, "runs_s": v["runs"], "compile_s": v["compile_s"],
                      "env_steps_per_s": a.batch * a.steps / t, "speedup": base / t})
-        print(f"  {solve_name:17s} {law:14s} {a.batch * a.steps / t:10.4g} env-steps/s  x{base / t:.2f}", flush=True)
+        print(f"  {solve_name:17s} {law:18s} {d} dev sub {S:4d} {a.batch * a.steps / t:10.4g} env-steps/s  x{base / t:.2f}",
+              flush=True)
     res = {"command": "python benchmarks/cpu_loop.py " + " ".join(argv or []), "host": platform.node(),
-           "device": str(jax.devices()[0].device_kind), "devices": len(jax.devices()), "jax": jax.__version__,
+           "device": str(jax.devices()[0].device_kind), "host_devices": ndev, "jax": jax.__version__,
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
            "rows": rows}
     from ncptc_jax.app.io import atomic_write_json
@@ -121,6 +165,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    import sys
-
     main(sys.argv[1:])

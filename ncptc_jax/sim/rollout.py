@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ncptc_jax.laws import ppf as _ppf
 from ncptc_jax.laws import references
@@ -296,13 +297,35 @@ def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1, checkpoint: int = 
 
 
 @functools.lru_cache(maxsize=64)
-def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1, checkpoint: int = 1):
+def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1, checkpoint: int = 1, sub_batch: int = 0,
+                 devices=None):
     """A jitted rollout for this scenario; batched=True vmaps over a leading axis of
-    every leaf of RolloutParams; checkpoint: see :func:`rollout`."""
+    every leaf of RolloutParams; checkpoint: see :func:`rollout`.
+
+    Batched only: sub_batch > 0 runs the batch sub_batch rollouts at a time (lax.map over
+    vmapped groups; a remainder runs as one smaller group), and devices (a tuple of
+    devices: the cache's key must hash) splits the batch over them with shard_map (B a multiple of len(devices)), each
+    device running its share sub_batch at a time. Results equal the plain vmapped
+    rollout's. Why: on a CPU, groups of tens of rollouts run faster than one
+    vmapped batch of a thousand, and jaxlib 0.10's batched LAPACK kernels (the learning
+    law's eigendecompositions) deadlock several busy host devices above about 64 rollouts
+    per call (docs/performance.md); `shard_batch` with a plain batched rollout leaves the
+    whole per-device share in one call."""
     f = functools.partial(rollout, scn, unroll=unroll, checkpoint=checkpoint)
-    if batched:
-        f = jax.vmap(f)
-    return jax.jit(f)
+    if not batched:
+        if sub_batch or devices:
+            raise ValueError("sub_batch and devices apply to a batched rollout (batched=True)")
+        return jax.jit(f)
+    if sub_batch < 0:
+        raise ValueError(f"sub_batch must be >= 0, got {sub_batch}")
+    g = (lambda p: jax.lax.map(f, p, batch_size=sub_batch)) if sub_batch else jax.vmap(f)
+    if devices:
+        from jax.sharding import Mesh, PartitionSpec
+
+        mesh = Mesh(np.asarray(list(devices)), ("batch",))
+        g = jax.shard_map(g, mesh=mesh, in_specs=PartitionSpec("batch"), out_specs=PartitionSpec("batch"),
+                          check_vma=False)
+    return jax.jit(g)
 
 
 def batch_params(p: RolloutParams, n: int) -> RolloutParams:
