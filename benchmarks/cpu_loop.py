@@ -102,7 +102,13 @@ def compiled(over, solve, batch, steps, devices=1, sub_batch=0):
         if devs:
             p = rollout.shard_batch(p, devs)
         t0 = time.perf_counter()
-        f = rollout.make_rollout(b.scenario, batched=True, sub_batch=sub_batch, devices=devs).lower(p).compile()
+        if solve is None:
+            g = rollout.make_rollout(b.scenario, batched=True, sub_batch=sub_batch, devices=devs)
+        else:  # a fresh trace: make_rollout's cache would return the program of the library's solve
+            if sub_batch or devs:
+                raise ValueError("the unrolled Cholesky variants run as one vmapped batch on one device")
+            g = jax.jit(jax.vmap(lambda q: rollout.rollout(b.scenario, q)))
+        f = g.lower(p).compile()
         return f, p, time.perf_counter() - t0
     finally:
         plants.forward_dynamics = saved
