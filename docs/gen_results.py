@@ -198,6 +198,24 @@ def page_cases(pg: Page) -> dict:
            "the float64 runs agree to the printed digits, so the float32 differences are rounding "
            "amplified by the learning laws on these arms ([performance](../performance.md)).",
            table(["run", "controller", "norm parameter error at the end", "violation steps", "min margin"], rows))
+    rel = "compare/refresh_block_cases_cpu2_20261217.json"
+    if rel in pg.manifest:
+        rows = []
+        for path, r in pg.json(rel)["cases"].items():
+            for refresh in ("step", "block"):
+                c = r[refresh]
+                rows.append([Path(path).stem, f"`{refresh}`" + (" (configured, eq. 25)" if refresh == "step" else ""),
+                             integer(c["ppb_violations"]), num(c["ppb_min_margin"]),
+                             " / ".join(num(x) for x in c["rmse"]), " / ".join(seconds(x) for x in c["settle_time"]),
+                             pct(c["param_error_final"], 2), f"{pct(c['param_error_worst_final'], 2)} ({c['param_worst_name']})",
+                             " / ".join(num(x) for x in c["tau_peak"])])
+        pg.add("## The block refresh on the paper's cases",
+               f"{pg.host_date(rel)}. NCLPTC as configured and with `learning.refresh = \"block\"` (Θ̄, N̄ "
+               "refreshed at block ends only, no eigensolve per step; [method](../method.md) §12.17), one "
+               "rollout each at the paper's gains.",
+               table(["case", "refresh", "violation steps", "min margin", "RMSE q1 / q2 [rad]", "settling q1 / q2",
+                      "norm parameter error at the end", "worst parameter at the end", "peak τ [N m]"], rows))
+        head["refresh_block"] = pg.json(rel)["cases"]
     return head
 
 
@@ -390,6 +408,23 @@ def page_throughput(pg: Page) -> dict:
            f"`ncptc bench --parts mjx6`, {pg.host_date(rel)}, {integer(m6c['mjx_6joint'][0]['steps'])} steps; "
            f"C `mj_step` on the same model: {num(m6c['c_mj_step_6joint_steps_per_s'])} steps/s.",
            table(["loop", "batch", "env-steps/s", "compile + first call"], rows))
+
+    rel = "throughput/cpu_loop_case1_cpu2_20261217.json"
+    if rel in pg.manifest:
+        js = pg.json(rel)
+        rows = [[r["law"] + (f" (`{', '.join(f'{k} = {json.dumps(v)}' for k, v in r['overrides'].items())}`)"
+                             if r["overrides"] else ""),
+                 r["solve"], integer(r.get("devices", 1)),
+                 integer(r["sub_batch"]) if r.get("sub_batch") else f"{integer(r['batch'])} (one vmapped batch)",
+                 num(r["env_steps_per_s"]), num(r["speedup"], 3)] for r in js["rows"]]
+        pg.add("## CPU: where a step of the batched Case 1 loop goes",
+               f"`python benchmarks/cpu_loop.py`, {pg.host_date(rel)}: batch {integer(js['rows'][0]['batch'])}, "
+               f"{integer(js['rows'][0]['steps'])} steps, metrics only, closed-form plant, the host split into "
+               f"{integer(js.get('host_devices', 1))} JAX devices; variants interleaved in one process, the "
+               "best of three runs; ratio to the shipped law as one vmapped batch on one device.",
+               table(["law", "plant solve", "devices", "rollouts per call on a device", "env-steps/s",
+                      "ratio"], rows))
+        head["cpu_loop"] = js
     return head
 
 
@@ -670,6 +705,30 @@ def page_tuning(pg: Page) -> dict:
                "sat controller.",
                table(["point", "variables", "training cost", "h", "surrogate: cosine", "surrogate: norm ratio",
                       "exact: cosine", "exact: norm ratio"], rows))
+    rel = "tuning/gradient_variants_case1_cpu2_20261217.json"
+    if rel in pg.manifest:
+        js = pg.json(rel)
+        tgt = js["target"]
+        rows = []
+        for v in js["variants"]:
+            ov = v["overrides"]
+            if v["variant"].startswith("polish:"):
+                desc = (f"shipped for {integer(ov['phase1_fre'])} FRE, then exact gradients from its selected gains "
+                        f"(lr {ov['polish_lr']:g})")
+            else:
+                desc = ", ".join(f"`{k} = {json.dumps(x)}`" for k, x in ov.items()) or "the shipped table"
+            reach = v["reached_target_at_fre"]
+            rows.append([v["variant"].split(":")[0], desc, integer(v["spent_fre"]), num(v["train_cost"], 4),
+                         num(v["heldout_cost"], 4), integer(v["heldout_violating_rollouts"]),
+                         integer(reach) if reach is not None else "never"])
+        pg.add("## Variants of the gradient tuner at a third of the budget",
+               f"{pg.host_date(rel)}. The shipped Case 1 scalar table tuned by the gradient method alone at "
+               f"{integer(js['budget_fre'])} FRE (a third of CMA-ES's budget), with one setting changed at a "
+               f"time; the target is CMA-ES's final held-out cost {num(tgt['heldout_cost'], 4)} (after "
+               f"{integer(tgt['budget_fre'])} FRE).",
+               table(["variant", "what changes", "FRE spent", "training cost", "held-out cost",
+                      "held-out violating rollouts", "FRE at which it reached the target"], rows))
+        heads["variants"] = js
     return heads
 
 SWEEPS = (("sweep/case1_sweep_n10000_{}_cpu2_20261217", "Case 1 at its full horizon: the shipped `[sweep]` table",
