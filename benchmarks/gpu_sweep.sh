@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # `ncptc sweep` of Case 1 (configs/case1_regulation.toml's [sweep] table, full 7 s horizon)
 # on one accelerator: N rollouts at each chunk size of CHUNKS, each in its own output folder
-# (compilation included in the wall time, as a user sees it, and reported apart from it by
-# the sweep's own progress log). Copies each run's summary.json and log to OUT, and the
-# table and figures of the first chunk size (few files: the device tool brings back at most 8).
+# (compilation included in the wall time, as a user sees it). Writes each run's wall time and
+# summary.json to OUT/sweep_chunkC.json with its log, and the table and figures of the first
+# chunk size as one archive (few files: the device tool brings back at most 8).
 # usage (from the repository root): [N=10000] [CHUNKS="1024 4096"] benchmarks/gpu_sweep.sh WORK OUT
-# Committed outputs: benchmarks/results/sweep/*_h100_*.{json,log} (benchmarks/results/MANIFEST.toml).
+# Its outputs, once run, belong under benchmarks/results/sweep/ named by the card (MANIFEST.toml).
 set -u
 work=${1:?WORK}; out=${2:?OUT}
 n=${N:-10000}; mkdir -p "$work" "$out"

@@ -68,10 +68,13 @@ def run_variant(cfg_path, label, ov, budget, target, polish_lr):
     raw = r1["tuned_config"]
     raw["tuning"] = copy.deepcopy(cfg["_raw"]["tuning"])
     raw["tuning"].update(methods=["gradient"], screen=0, lr=polish_lr, grad_surrogate="none", eval_every=1)
-    with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / "polish.toml"
-        p.write_text(to_toml(raw))
-        cfg2 = config.load(str(p))
+    # beside the config, so that its relative paths (base, model files) resolve as the original's
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", dir=Path(cfg_path).parent, delete=False) as fh:
+        fh.write(to_toml(raw))
+    try:
+        cfg2 = config.load(fh.name)
+    finally:
+        Path(fh.name).unlink()
     r2 = loop.run_tuning(cfg2, budget=budget - spent1)
     row = _row(label, {"phase1_fre": b1, "polish_lr": polish_lr, "grad_surrogate": "none"}, r2, target,
                time.perf_counter() - t)

@@ -304,13 +304,14 @@ def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1, checkpoi
 
     Batched only: sub_batch > 0 runs the batch sub_batch rollouts at a time (lax.map over
     vmapped groups; a remainder runs as one smaller group), and devices (a tuple of
-    devices: the cache's key must hash) splits the batch over them with shard_map (B a multiple of len(devices)), each
-    device running its share sub_batch at a time. Results equal the plain vmapped
-    rollout's. Why: on a CPU, groups of tens of rollouts run faster than one
-    vmapped batch of a thousand, and jaxlib 0.10's batched LAPACK kernels (the learning
-    law's eigendecompositions) deadlock several busy host devices above about 64 rollouts
-    per call (docs/performance.md); `shard_batch` with a plain batched rollout leaves the
-    whole per-device share in one call."""
+    devices, so that the cache's key hashes) splits the batch over them with shard_map (B a
+    multiple of len(devices)), each device running its share sub_batch at a time. Results
+    equal the plain vmapped rollout's. Why: on a CPU split into several host devices,
+    `shard_batch` with a plain batched rollout leaves each device's whole share in one call,
+    and jaxlib 0.10's batched LAPACK kernels (the learning law's eigendecompositions)
+    deadlock several busy host devices above about 64 rollouts per call
+    (docs/performance.md); sub_batch <= 64 with devices keeps every call below that.
+    """
     f = functools.partial(rollout, scn, unroll=unroll, checkpoint=checkpoint)
     if not batched:
         if sub_batch or devices:
