@@ -121,15 +121,15 @@ def test_sharded_batch_matches_single_device():
 
 
 def test_sub_batched_and_shard_mapped_rollout_match_the_vmapped_one():
-    """make_rollout's sub_batch (lax.map over vmapped groups, with a remainder group) and
-    devices (shard_map over 2 host devices, each running its share sub_batch at a time)
-    give the plain vmapped batch's trajectories and metrics."""
+    """make_rollout's sub_batch and devices together (shard_map over 2 host devices, each
+    running its share of 4 as lax.map over a vmapped group of 3 and a remainder of 1) give
+    the plain vmapped batch's trajectories and metrics."""
     assert len(jax.local_devices()) >= 2
     b = build.build(short_config(horizon=0.05))
     p = rollout.batch_params(b.params, 8)
     p = p._replace(q0=p.q0 * jnp.linspace(0.9, 1.1, 8, dtype=p.q0.dtype)[:, None])
     ref = rollout.make_rollout(b.scenario, batched=True)(p)
-    for kw in ({"sub_batch": 3}, {"sub_batch": 2, "devices": tuple(jax.local_devices()[:2])}):
+    for kw in ({"sub_batch": 3, "devices": tuple(jax.local_devices()[:2])},):
         out = rollout.make_rollout(b.scenario, batched=True, **kw)(p)
         np.testing.assert_allclose(out.record.q, ref.record.q, rtol=1e-6, atol=1e-7)
         # float32 rounding of other batch shapes, amplified by the learning law (q agrees to 1e-6)
