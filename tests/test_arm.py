@@ -137,8 +137,6 @@ TREE_XML = """<mujoco><option gravity="0.3 -0.2 -9.81"/><worldbody>
 </body></worldbody></mujoco>"""
 
 
-
-
 @pytest.mark.parametrize("source", [*MODELS, TREE_XML, SLIDER_XML])
 def test_recursive_dynamics_against_mujoco_c(source):
     """Spatial-algebra regressor, split regressor, mass matrix (CRBA) and bias (RNEA)

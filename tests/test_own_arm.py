@@ -79,8 +79,6 @@ def three_link_mjcf() -> str:
 </mujoco>"""
 
 
-
-
 def test_urdf_and_mjcf_forms_of_the_same_arm_give_the_same_base_regressor_and_torques():
     """The shipped URDF and its MJCF twin written by hand: the same base parameter set, the
     same base regressor and parameters to 1e-10 (float64), the same mj_inverse torques."""
