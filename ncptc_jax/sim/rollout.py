@@ -308,10 +308,10 @@ def make_rollout(scn: Scenario, batched: bool = False, unroll: int = 1, checkpoi
     multiple of len(devices)), each device running its share sub_batch at a time. Results
     equal the plain vmapped rollout's to float rounding (tests/test_rollout.py). Why: on a
     CPU split into several host devices, `shard_batch` with a plain batched rollout leaves
-    each device's whole share in one call,
-    and jaxlib 0.10's batched LAPACK kernels (the learning law's eigendecompositions)
-    deadlock several busy host devices above about 64 rollouts per call
-    (docs/performance.md); sub_batch <= 64 with devices keeps every call below that.
+    each device's whole share in one call, and jaxlib 0.10's batched LAPACK kernels (the
+    learning law's eigendecompositions) deadlock several busy host devices above about 64
+    rollouts per call (docs/performance.md); sub_batch <= 64 with devices keeps every call
+    below that.
     """
     f = functools.partial(rollout, scn, unroll=unroll, checkpoint=checkpoint)
     if not batched:
