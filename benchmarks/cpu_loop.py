@@ -5,9 +5,10 @@ size, in one process, with the shipped law and with the options that change the 
 cost (`learning.refresh = "block"`, the learning step's eigensolver `learning.eigh =
 "jacobi"`: fused Jacobi sweeps over the batch instead of one LAPACK call per matrix, the
 lambda_min monitor off, no learning at all), and
-the plant's solve H^-1 (tau - bias) by `jnp.linalg.solve` (the library's: a batched LAPACK
-call on a CPU) or by an unrolled Cholesky in plain jnp (`--cholesky`, a candidate that is
-not in the library, for the laws of `--shard-laws`). The process splits the host into
+the plant's solve H^-1 (tau - bias) by the library's `plants.spd_solve` (an unrolled
+Cholesky factorisation in plain jnp for n <= 8) or by `jnp.linalg.solve` (`--lu`: a
+batched LAPACK call per matrix on a CPU, the library's solve before spd_solve, for the
+shipped law). The process splits the host into
 `--host-devices` JAX devices (XLA_FLAGS, as `ncptc sweep --host-devices` does): every
 variant runs as one vmapped batch on one of them, and the laws of `--shard-laws` also
 `--sub-batches` rollouts at a time (`make_rollout(sub_batch=S)`: lax.map over vmapped
@@ -15,9 +16,9 @@ groups) on one device and on all of them (`devices=`: shard_map, each device run
 share S at a time). Every variant is compiled first, then the variants are timed in
 interleaved rounds (the best of `--rounds`), so the ratios compare runs under the same
 machine load. Ratios are against the shipped law, one vmapped batch on one device, with
-the library's solve.
+the LU solve (`--lu`; without it, against the library's solve).
 
-    python benchmarks/cpu_loop.py --cholesky --out benchmarks/results/throughput/cpu_loop_case1_cpu2_YYYYMMDD.json
+    python benchmarks/cpu_loop.py --lu --out benchmarks/results/throughput/cpu_loop_case1_cpu2_YYYYMMDD.json
 """
 from __future__ import annotations
 
@@ -62,22 +63,9 @@ LAW = {  # learning-law settings: (label, overrides)
 }
 
 
-def _cholesky_solve(A, b):
-    """x = A^-1 b for SPD (..., n, n) A by an unrolled Cholesky factorisation (small n)."""
-    n = A.shape[-1]
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        s = A[..., j, j] - sum((L[j][k] * L[j][k] for k in range(j)), 0.0)
-        L[j][j] = jnp.sqrt(s)
-        for i in range(j + 1, n):
-            L[i][j] = (A[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) / L[j][j]
-    y = []
-    for i in range(n):
-        y.append((b[..., i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) / L[i][i])
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), 0.0)) / L[i][i]
-    return jnp.stack(x, axis=-1)
+def _lu_solve(A, b):
+    """x = A^-1 b by jnp.linalg.solve (LU; on a CPU one LAPACK call per matrix)."""
+    return jnp.linalg.solve(A, b[..., None])[..., 0]
 
 
 def _forward_dynamics_with(solve):
@@ -102,12 +90,9 @@ def compiled(over, solve, batch, steps, devices=1, sub_batch=0):
         if devs:
             p = rollout.shard_batch(p, devs)
         t0 = time.perf_counter()
-        if solve is None:
-            g = rollout.make_rollout(b.scenario, batched=True, sub_batch=sub_batch, devices=devs)
-        else:  # a fresh trace: make_rollout's cache would return the program of the library's solve
-            if sub_batch or devs:
-                raise ValueError("the unrolled Cholesky variants run as one vmapped batch on one device")
-            g = jax.jit(jax.vmap(lambda q: rollout.rollout(b.scenario, q)))
+        # make_rollout unwrapped from its cache: a cached program would keep the solve it was
+        # traced with
+        g = rollout.make_rollout.__wrapped__(b.scenario, batched=True, sub_batch=sub_batch, devices=devs)
         f = g.lower(p).compile()
         return f, p, time.perf_counter() - t0
     finally:
@@ -120,8 +105,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=1024)
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--cholesky", action="store_true",
-                    help="also the laws of --shard-laws with the unrolled Cholesky solve (one device)")
+    ap.add_argument("--lu", action="store_true",
+                    help="also the shipped law with jnp.linalg.solve (LU), one vmapped batch on one device: the baseline")
     ap.add_argument("--host-devices", type=int, default=2, help="JAX devices the host is split into (read before JAX starts)")
     ap.add_argument("--shard-laws", default="shipped law,refresh block",
                     help="comma-separated laws also run in sub-batches, on one device and on every host device")
@@ -132,15 +117,16 @@ def main(argv=None):
     ndev = len(jax.devices())
     shard_laws = [x for x in a.shard_laws.split(",") if x]
     subs = [int(x) for x in a.sub_batches.split(",") if x]
-    plan = [("jnp.linalg.solve", law, 1, 0) for law in LAW]
+    LIB, LU = "spd_solve (library)", "jnp.linalg.solve"
+    base_key = (LU if a.lu else LIB, "shipped law", 1, 0)
+    plan = [(LU, "shipped law", 1, 0)] if a.lu else []
+    plan += [(LIB, law, 1, 0) for law in LAW]
     for law in shard_laws:
         for S in subs:
-            plan += [("jnp.linalg.solve", law, 1, S)] + ([("jnp.linalg.solve", law, ndev, S)] if ndev > 1 else [])
-    if a.cholesky:
-        plan += [("unrolled Cholesky", law, 1, 0) for law in shard_laws]
+            plan += [(LIB, law, 1, S)] + ([(LIB, law, ndev, S)] if ndev > 1 else [])
     variants = {}
     for solve_name, law, d, S in plan:
-        solve = _cholesky_solve if solve_name == "unrolled Cholesky" else None
+        solve = _lu_solve if solve_name == LU else None
         f, p, c = compiled(LAW[law], solve, a.batch, a.steps, d, S)
         jax.block_until_ready(f(p))  # the first call
         variants[(solve_name, law, d, S)] = {"f": f, "p": p, "compile_s": c, "runs": []}
@@ -150,7 +136,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             jax.block_until_ready(v["f"](v["p"]))
             v["runs"].append(time.perf_counter() - t0)
-    base = min(variants[("jnp.linalg.solve", "shipped law", 1, 0)]["runs"])
+    base = min(variants[base_key]["runs"])
     rows = []
     for (solve_name, law, d, S), v in variants.items():
         t = min(v["runs"])
@@ -158,7 +144,7 @@ def main(argv=None):
                      "batch": a.batch,
                      "steps": a.steps, "run_s": t, "runs_s": v["runs"], "compile_s": v["compile_s"],
                      "env_steps_per_s": a.batch * a.steps / t, "speedup": base / t})
-        print(f"  {solve_name:17s} {law:18s} {d} dev sub {S:4d} {a.batch * a.steps / t:10.4g} env-steps/s  x{base / t:.2f}",
+        print(f"  {solve_name:19s} {law:18s} {d} dev sub {S:4d} {a.batch * a.steps / t:10.4g} env-steps/s  x{base / t:.2f}",
               flush=True)
     res = {"command": "python benchmarks/cpu_loop.py " + " ".join(argv or []), "host": platform.node(),
            "device": str(jax.devices()[0].device_kind), "host_devices": ndev, "jax": jax.__version__,

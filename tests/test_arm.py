@@ -205,3 +205,55 @@ def test_six_joint_closed_loop_short_run():
     assert met["ppb_violations"] == 0 and not met["diverged"]
     err0 = np.linalg.norm(np.asarray(traj.record.theta_hat[0]) - b.theta) / np.linalg.norm(b.theta)
     assert met["param_error_final"] < 0.9 * err0
+
+
+@pytest.mark.parametrize("source", [*MODELS, TREE_XML])
+def test_forward_dynamics_against_mujoco_c(source):
+    """The closed-form plant's qdd = H^-1 (tau - bias) (the unrolled Cholesky solve, n <= 8)
+    against MuJoCo's C engine: mj_forward's qacc with tau applied as generalized forces."""
+    from ncptc_jax.models import plants
+
+    a = arm.load_arm(source)
+    m = mujoco.MjModel.from_xml_string(a.xml)
+    m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    d = mujoco.MjData(m)
+    f = jax.jit(lambda q, qd, tau: plants.forward_dynamics(a, jnp.asarray(a.theta_base), q, qd, tau))
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        q, qd, tau = rng.uniform(-2, 2, a.n), rng.uniform(-2, 2, a.n), rng.uniform(-5, 5, a.n)
+        d.qpos[:], d.qvel[:], d.qfrc_applied[:], d.ctrl[:] = q, qd, tau, 0.0
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(f(q, qd, tau), d.qacc, rtol=1e-8, atol=1e-8)
+
+
+def test_spd_solve_against_numpy_and_its_gradient():
+    """spd_solve against numpy's solve for n = 1..9 (9: the library-solve fallback), batched,
+    in float64 and float32; its gradient in A and b against central differences."""
+    from ncptc_jax.models.plants import SPD_UNROLL_MAX_N, spd_solve
+
+    rng = np.random.default_rng(2)
+    for n in range(1, SPD_UNROLL_MAX_N + 2):
+        G = rng.normal(size=(3, n, n))
+        A = G @ np.swapaxes(G, -1, -2) + n * np.eye(n)
+        b = rng.normal(size=(3, n))
+        ref = np.linalg.solve(A, b[..., None])[..., 0]
+        np.testing.assert_allclose(jax.jit(spd_solve)(A, b), ref, rtol=1e-11, atol=1e-11)
+        x32 = spd_solve(jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32))
+        assert x32.dtype == jnp.float32
+        np.testing.assert_allclose(x32, ref, rtol=2e-4, atol=2e-4)
+    n = 4
+    G = rng.normal(size=(n, n))
+    A0, b0 = G @ G.T + n * np.eye(n), rng.normal(size=n)
+    w = rng.normal(size=n)
+    fun = lambda A, b: jnp.dot(w, spd_solve(0.5 * (A + A.T), b))
+    gA, gb = jax.grad(fun, argnums=(0, 1))(jnp.asarray(A0), jnp.asarray(b0))
+    h = 1e-6
+    for (i, j) in [(0, 0), (1, 2), (3, 1)]:
+        E = np.zeros((n, n))
+        E[i, j] = h
+        fd = (fun(A0 + E, b0) - fun(A0 - E, b0)) / (2 * h)
+        np.testing.assert_allclose(gA[i, j], fd, rtol=1e-6, atol=1e-9)
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        np.testing.assert_allclose(gb[i], (fun(A0, b0 + e) - fun(A0, b0 - e)) / (2 * h), rtol=1e-6, atol=1e-9)

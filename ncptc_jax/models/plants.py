@@ -23,10 +23,45 @@ class RigidState(NamedTuple):
     qd: jax.Array
 
 
+# Up to this many joints the plant solves H qdd = rhs by an unrolled Cholesky factorisation
+# in plain jnp; above it by jnp.linalg.solve. Why: on a CPU, jnp.linalg.solve of a batch of
+# small matrices is one LAPACK call per matrix outside XLA's fusions (and, in batched
+# shard-mapped rollouts, one of the library calls that jaxlib 0.10's CPU runtime can
+# deadlock on), while the unrolled factorisation is a few dozen fused elementwise ops over
+# the batch. The cost of unrolling grows as n^3, so large n keeps the library solve.
+SPD_UNROLL_MAX_N = 8
+
+
+def spd_solve(A, b):
+    """x = A^-1 b for symmetric positive definite A (..., n, n) and b (..., n), by an
+    unrolled Cholesky factorisation A = L L^T (static n <= SPD_UNROLL_MAX_N; larger n falls
+    back to jnp.linalg.solve). Differentiable in A and b. A pivot that is not positive (A not
+    positive definite to working precision) is clamped to the dtype's tiny, so the result
+    stays finite (and huge) instead of NaN: a rollout fed such a plant is flagged diverged."""
+    n = A.shape[-1]
+    if n > SPD_UNROLL_MAX_N:
+        return jnp.linalg.solve(A, b[..., None])[..., 0]
+    tiny = jnp.finfo(A.dtype).tiny
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = A[..., j, j] - sum((L[j][k] * L[j][k] for k in range(j)), 0.0)
+        L[j][j] = jnp.sqrt(jnp.maximum(s, tiny))
+        for i in range(j + 1, n):
+            L[i][j] = (A[..., i, j] - sum((L[i][k] * L[j][k] for k in range(j)), 0.0)) / L[j][j]
+    y = []
+    for i in range(n):  # L y = b
+        y.append((b[..., i] - sum((L[i][k] * y[k] for k in range(i)), 0.0)) / L[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):  # L^T x = y
+        x[i] = (y[i] - sum((L[k][i] * x[k] for k in range(i + 1, n)), 0.0)) / L[i][i]
+    return jnp.stack(x, axis=-1)
+
+
 def forward_dynamics(arm, theta, q, qd, tau):
-    """qdd = H(q)^-1 (tau - C qd - F qd - g), (n,)."""
+    """qdd = H(q)^-1 (tau - C qd - F qd - g), (n,), by spd_solve (H is the arm's mass matrix,
+    symmetric positive definite for physical parameters)."""
     H = arm.mass_matrix(theta, q)
-    return jnp.linalg.solve(H, tau - arm.bias(theta, q, qd))
+    return spd_solve(H, tau - arm.bias(theta, q, qd))
 
 
 @dataclasses.dataclass(frozen=True)
