@@ -45,6 +45,9 @@ VARIANTS = (  # (label, overrides of the [tuning] table)
     ("lr 0.2", {"lr": 0.2}),
     ("surrogate width 0.2", {"surrogate_width": 0.2}),
     ("polish:600", {}),
+    ("no screening (adam from u0)", {"screen": 0}),
+    ("restart after 3 stalled evaluations", {"patience": 3}),
+    ("restart after 3 stalled evaluations; surrogate width 0.2", {"patience": 3, "surrogate_width": 0.2}),
 )
 
 
@@ -97,14 +100,14 @@ def main(argv=None):
     ap.add_argument("--target", required=True, help="TUNING_JSON:METHOD whose final held-out cost is the target")
     ap.add_argument("--fraction", type=float, default=1 / 3, help="budget = this x the table's tuning.budget")
     ap.add_argument("--polish-lr", type=float, default=0.03)
-    ap.add_argument("--only", default=None, help="comma-separated variant labels (default: all)")
+    ap.add_argument("--only", default=None, help="variant labels separated by '|' (default: all)")
     ap.add_argument("--out", default="out/gradient_variants.json")
     a = ap.parse_args(argv)
     path, method = a.target.rsplit(":", 1)
     tj = json.loads(Path(path).read_text())
     target = tj["methods"][method]["heldout"]["cost"]
     budget = a.fraction * float(config.load(a.config)["tuning"]["budget"])
-    only = set(a.only.split(",")) if a.only else None
+    only = set(a.only.split("|")) if a.only else None
     res = {"command": "python benchmarks/gradient_variants.py " + " ".join(argv), "config": a.config,
            "target": {"from": a.target, "heldout_cost": target, "budget_fre": tj["methods"][method]["spent"]},
            "budget_fre": budget, "device": str(jax.devices()[0].device_kind), "host": platform.node(),

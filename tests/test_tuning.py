@@ -295,6 +295,40 @@ def test_gradient_plan_halves_the_starts_and_fits_the_budget():
     assert cost <= 1000.0 < cost + 4.0
 
 
+def test_gradient_restarts_from_the_next_screened_point_when_a_descent_stalls():
+    """Two basins built on the two screened points X0, X1: X0 is the better point but a
+    local minimum (0.1); the global minimum (0) lies 0.55 from X1. Without `patience` the
+    descent from X0 stays at 0.1; with it the stalled descent ends and a second one from X1
+    finds the minimum, and once that one has stalled too a third starts from u0; within
+    the budget, and an interrupted search resumes to the same."""
+    p, seed = 2, 3
+    X = 0.0 + 2.0 * search.sobol_box(p, 2, seed + 13)  # the points GradientSearch screens
+    d = np.array([0.55, 0.0])
+    cost = lambda X_, i: np.sum((np.asarray(X_) - ([X[0]] if i == 0 else [X[1] + d])[0]) ** 2, axis=-1)
+    f = lambda Xs: np.minimum(cost(Xs, 0) + 0.1, cost(Xs, 1))
+    def g(Xs):
+        Xs = np.asarray(Xs)
+        first = (cost(Xs, 0) + 0.1 <= cost(Xs, 1))[:, None]
+        return f(Xs), np.where(first, 2.0 * (Xs - X[0]), 2.0 * (Xs - X[1] - d))
+    # preconditions of the construction: X0 screens best, X1 second, u0 = 0 last
+    fx = f(np.concatenate([X, np.zeros((1, p))]))
+    assert fx[0] == pytest.approx(0.1) and fx[1] == pytest.approx(0.3025) and fx[2] > fx[1], fx
+    prob = search.Problem(np.zeros(p), lambda x: x, 1, f, g, 2.0, float(fx[2]), seed, jnp.float64)
+    kw = dict(screen=2, radius=2.0, lr_floor=0.01)
+    st, _ = _run(search.GradientSearch(300.0, 0.1, 10.0, **kw), prob)
+    assert st["best_train"] == pytest.approx(0.1, abs=1e-3) and st["descents"] == 1
+    m = search.GradientSearch(300.0, 0.1, 10.0, patience=3, **kw)
+    st, n = _run(m, prob)
+    starts = {r["descent"]: r["starts"] for r in st["trace"]}
+    assert starts[1] == [1] and starts[2] == [2] and st["best_train"] < 1e-3  # X0, then X1
+    assert st["descents"] == 3 and starts[3] == [0]  # converged again: the last start, u0
+    assert st["spent"] <= 300.0 + 1e-9 and sum(bool(r.get("restart")) for r in st["trace"]) == 2
+    half, _ = _run(m, prob, stop_at=n // 2)
+    while not m.done(half):
+        half = m.step(prob, json.loads(json.dumps(half)))
+    assert half == st
+
+
 # ----------------------------------------------------------------------------- the run
 @pytest.fixture(scope="module")
 def tiny_run():

@@ -141,6 +141,9 @@ COMMON: dict[str, dict[str, tuple]] = {
         # the gradient tuner evaluates its iterates' training cost every eval_every iterations
         # (and at each halving and the last), choosing among the evaluated ones
         "eval_every": ("int", 1, _rng(1, 100_000)),
+        # a descent whose best training cost has not improved over `patience` evaluated
+        # iterates restarts from the best unused screened point (0: never)
+        "patience": ("int", 0, _rng(0, 100_000)),
         "lr": ("float", 0.1, POS), "clip": ("float", 1.0, POS),
         # 'auto': forward or reverse mode by the number of variables (tune/tuner.py: plan_gradient)
         "grad_mode": ("str", "auto", ("auto", "forward", "reverse")),

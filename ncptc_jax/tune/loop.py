@@ -253,7 +253,8 @@ def methods_from(tc, budget) -> list:
         if m == "gradient":
             out.append(search.GradientSearch(budget, tc["lr"], tc["clip"], screen=tc["screen"],
                                              radius=tc["screen_radius"], starts=tc["starts"], rung=tc["rung"],
-                                             chunk=tc["blackbox_chunk"], eval_every=tc["eval_every"]))
+                                             chunk=tc["blackbox_chunk"], eval_every=tc["eval_every"],
+                                             patience=tc["patience"]))
         elif m == "random":
             out.append(search.RandomSearch(budget, tc["sigma"], chunk=tc["blackbox_chunk"]))
         elif m == "cma_es":
@@ -390,7 +391,7 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
                           "wall_s": st["wall_s"], "train_cost": st["best_train"],
                           "heldout": _heldout_summary(ev, x, spec), "gains": tuner.gains_dict(u, spec, name),
                           "omega_margin": om, "iota_margin": io, "identification": identification_check(s, u)}
-        for k in ("pop", "gens", "n", "schedule", "start_ids", "screen_c", "trace"):
+        for k in ("pop", "gens", "n", "schedule", "start_ids", "descents", "screen_c", "trace"):
             if k in st:
                 methods[mname][k] = st[k]
     finite = lambda m: methods[m]["train_cost"] if methods[m]["train_cost"] is not None else math.inf

@@ -21,6 +21,10 @@ Methods:
     iterations (successive halving) down to one, with a cosine schedule over the
     iterations the budget pays for. Gradients are those of the surrogate controller
     (tuner.surrogate); the training cost of each iterate is the configured controller's.
+    With `patience` P > 0, a descent down to one start that has not lowered its own best
+    training cost by a relative 1e-3 over P evaluated iterates has stalled: it ends, and a
+    new descent (a fresh schedule over the remaining budget) starts from the best screened
+    point no descent has started from (multi-start local search; none left: it goes on).
   * RandomSearch ('random'): u0 + sigma N(0, I).
   * CMAES ('cma_es'): evosax's CMA-ES from u0 with step size sigma and its default
     population 4 + floor(3 ln p).
@@ -201,10 +205,12 @@ class GradientSearch:
     name = "gradient"
 
     def __init__(self, budget: float, lr: float, clip: float, screen: int = 16, radius: float = 2.0,
-                 starts: int = 1, rung: int = 4, chunk: int = 1, lr_floor: float = 0.1, eval_every: int = 1):
+                 starts: int = 1, rung: int = 4, chunk: int = 1, lr_floor: float = 0.1, eval_every: int = 1,
+                 patience: int = 0):
         self.budget, self.lr, self.clip = float(budget), float(lr), float(clip)
         self.screen, self.radius, self.starts, self.rung = int(screen), float(radius), int(starts), int(rung)
         self.chunk, self.lr_floor, self.eval_every = max(1, int(chunk)), float(lr_floor), max(1, int(eval_every))
+        self.patience = max(0, int(patience))
 
     # ------------------------------------------------------------------ the schedule
     def _iter_cost(self, prob: Problem, M: int, evaluate: bool = True) -> float:
@@ -272,17 +278,35 @@ class GradientSearch:
         if not sched:
             st["phase"] = "done"
             return st
-        # the starts: u0 and the screened points, best training cost first
+        # the starts: u0 and the screened points, best training cost first, none twice
         X = np.concatenate([prob.flat0[None], np.asarray(st["screen_X"], np.float64).reshape(-1, prob.p)])
         c = np.asarray([_inf(prob.c0)] + [_inf(x) for x in st["screen_c"]])
-        order = np.argsort(c, kind="stable")[: sched[0]]
+        used = set(st.get("used", []))
+        order = np.asarray([i for i in np.argsort(c, kind="stable") if int(i) not in used][: sched[0]], int)
+        if order.size == 0:
+            st["phase"] = "done"
+            return st
+        sched = [min(M, order.size) for M in sched]
         U = X[order]
         opt = self._optimizer(len(sched))
         os_ = opt.vinit(jnp.asarray(U, prob.dtype))
         st.update(phase="descend", schedule=sched, U=U.tolist(), start_ids=order.tolist(),
                   opt=[np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(os_)],
-                  last_c=[_fin(x) for x in c[order]])
+                  last_c=[_fin(x) for x in c[order]], it=0, used=sorted(used | {int(i) for i in order}),
+                  descents=st.get("descents", 0) + 1, desc_best=_fin(np.min(c[order])), stall=0)
         return st
+
+    def _stalled(self, st: dict, cs) -> bool:
+        """Whether the descent (down to one start) has gone `patience` evaluated iterates
+        without lowering its best training cost by a relative 1e-3 (updates the count)."""
+        if not self.patience or len(st["U"]) > 1:
+            return False
+        c, best = float(np.min(np.asarray([_inf(x) for x in cs]))), _inf(st["desc_best"])
+        if c < best - 1e-3 * abs(best) or not math.isfinite(best):
+            st["desc_best"], st["stall"] = _fin(min(c, best)), 0
+            return False
+        st["stall"] += 1
+        return st["stall"] >= self.patience
 
     def _opt_state(self, prob: Problem, opt, M: int, leaves):
         ref, treedef = jax.tree_util.tree_flatten(opt.vinit(jnp.zeros((M, prob.p), prob.dtype)))
@@ -304,7 +328,7 @@ class GradientSearch:
         upd, os_ = opt.vupdate(jnp.asarray(G, prob.dtype), os_, jnp.asarray(U, prob.dtype))
         U = U + np.asarray(upd, np.float64)
         evaluate = self._evaluates(sched, it)
-        row = {"it": it, "starts": st["start_ids"], "surrogate": [_fin(v) for v in V]}
+        row = {"it": it, "descent": st.get("descents", 1), "starts": st["start_ids"], "surrogate": [_fin(v) for v in V]}
         if evaluate:  # the new iterates' training costs (the controller as configured)
             cs = np.asarray(prob.train_cost(U), np.float64)
             _offer(st, U, cs)
@@ -315,6 +339,11 @@ class GradientSearch:
         st.update(U=U.tolist(), opt=[np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(os_)], it=it + 1)
         if st["it"] >= len(sched):
             st["phase"] = "done"
+        elif evaluate and self._stalled(st, st["last_c"]):
+            n_starts = 1 + len(st["screen_X"])
+            if len(st["used"]) < n_starts:
+                row["restart"] = True
+                st["phase"] = "plan"  # a new descent from the best unused screened point
         return st
 
 
