@@ -46,6 +46,7 @@ VARIANTS = (  # (label, overrides of the [tuning] table)
     ("surrogate width 0.2", {"surrogate_width": 0.2}),
     ("polish:600", {}),
     ("no screening (adam from u0)", {"screen": 0}),
+    ("lr 0.2, surrogate width 0.2", {"lr": 0.2, "surrogate_width": 0.2}),
     ("restart after 3 stalled evaluations", {"patience": 3}),
     ("restart after 3 stalled evaluations; surrogate width 0.2", {"patience": 3, "surrogate_width": 0.2}),
 )

@@ -23,7 +23,6 @@ import dataclasses
 import functools
 import math
 import time
-from pathlib import Path
 from typing import Callable, NamedTuple, Protocol
 
 import jax
