@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import sys
 import tomllib
 from pathlib import Path
@@ -409,7 +408,7 @@ def page_throughput(pg: Page) -> dict:
            f"C `mj_step` on the same model: {num(m6c['c_mj_step_6joint_steps_per_s'])} steps/s.",
            table(["loop", "batch", "env-steps/s", "compile + first call"], rows))
 
-    rel = "throughput/cpu_loop_case1_cpu2_20261217.json"
+    rel = "throughput/cpu_loop_spd_solve_case1_cpu2_20261217.json"
     if rel in pg.manifest:
         js = pg.json(rel)
         rows = [[r["law"] + (f" (`{', '.join(f'{k} = {json.dumps(v)}' for k, v in r['overrides'].items())}`)"
@@ -421,7 +420,9 @@ def page_throughput(pg: Page) -> dict:
                f"`python benchmarks/cpu_loop.py`, {pg.host_date(rel)}: batch {integer(js['rows'][0]['batch'])}, "
                f"{integer(js['rows'][0]['steps'])} steps, metrics only, closed-form plant, the host split into "
                f"{integer(js.get('host_devices', 1))} JAX devices; variants interleaved in one process, the "
-               "best of three runs; ratio to the shipped law as one vmapped batch on one device.",
+               "best of three runs; ratio to the shipped law as one vmapped batch on one device with the plant "
+               "solved by `jnp.linalg.solve` (LU), the library's loop before `plants.spd_solve`. The run "
+               "before spd_solve, with the LU solve throughout: `throughput/cpu_loop_case1_cpu2_20261217.json`.",
                table(["law", "plant solve", "devices", "rollouts per call on a device", "env-steps/s",
                       "ratio"], rows))
         head["cpu_loop"] = js
@@ -560,8 +561,11 @@ def page_robustness(pg: Page) -> dict:
 # the tuning studies (docs/tuning.md): (result file stem, title, the config that ran it)
 TUNES = (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, the shipped table: 6 variables",
           "configs/case1_regulation.toml"),
-         ("tuning/case1_high_tune_cpu2_20261217", "Case 1, per-joint gains and a diagonal Gamma: 16 variables",
+         ("tuning/case1_high_lr02_tune_cpu2_20261217", "Case 1, per-joint gains and a diagonal Gamma: 16 variables",
           "configs/tuning/case1_high.toml"),
+         ("tuning/case1_high_tune_cpu2_20261217",
+          "Case 1, 16 variables, the gradient tuner's step at the shipped 0.1 (before the config's lr = 0.2)",
+          "configs/tuning/case1_high.toml with tuning.lr = 0.1"),
          ("tuning/case1_identification_tune_cpu2_20261217", "Case 1 with the identification term: 6 variables, 3 s",
           "configs/tuning/case1_identification.toml"),
          ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, per-joint gains and a diagonal Gamma: 71 variables",
@@ -705,8 +709,9 @@ def page_tuning(pg: Page) -> dict:
                "sat controller.",
                table(["point", "variables", "training cost", "h", "surrogate: cosine", "surrogate: norm ratio",
                       "exact: cosine", "exact: norm ratio"], rows))
-    rel = "tuning/gradient_variants_case1_cpu2_20261217.json"
-    if rel in pg.manifest:
+    for rel, title, what in VARIANT_FILES:
+        if rel not in pg.manifest:
+            continue
         js = pg.json(rel)
         tgt = js["target"]
         rows = []
@@ -720,16 +725,27 @@ def page_tuning(pg: Page) -> dict:
             reach = v["reached_target_at_fre"]
             rows.append([v["variant"].split(":")[0], desc, integer(v["spent_fre"]), num(v["train_cost"], 4),
                          num(v["heldout_cost"], 4), integer(v["heldout_violating_rollouts"]),
-                         integer(reach) if reach is not None else "never"])
-        pg.add("## Variants of the gradient tuner at a third of the budget",
-               f"{pg.host_date(rel)}. The shipped Case 1 scalar table tuned by the gradient method alone at "
-               f"{integer(js['budget_fre'])} FRE (a third of CMA-ES's budget), with one setting changed at a "
-               f"time; the target is CMA-ES's final held-out cost {num(tgt['heldout_cost'], 4)} (after "
-               f"{integer(tgt['budget_fre'])} FRE).",
+                         integer(reach) if reach is not None else "never", num(v["grad_fre"], 2)])
+        pg.add(title,
+               f"{pg.host_date(rel)}. {what} tuned by the gradient method alone at "
+               f"{integer(js['budget_fre'])} FRE, with the settings of each row changed; the target is CMA-ES's "
+               f"final held-out cost {num(tgt['heldout_cost'], 4)} (after {integer(tgt['budget_fre'])} FRE, "
+               f"`{tgt['from'].split('/')[-1]}`). The last column is the gradient's cost as the run measured it: "
+               "the schedule follows from it.",
                table(["variant", "what changes", "FRE spent", "training cost", "held-out cost",
-                      "held-out violating rollouts", "FRE at which it reached the target"], rows))
-        heads["variants"] = js
+                      "held-out violating rollouts", "FRE at which it reached the target", "gradient FRE"], rows))
+        heads.setdefault("variants", js)
     return heads
+
+VARIANT_FILES = (
+    ("tuning/gradient_variants_case1_cpu2_20261217.json", "## Variants of the gradient tuner at a third of the budget",
+     "The shipped Case 1 scalar table (6 variables)"),
+    ("tuning/gradient_variants_restarts_case1_cpu2_20261217.json",
+     "## More variants at a third of the budget: no screening, restarts",
+     "The shipped Case 1 scalar table (6 variables)"),
+    ("tuning/gradient_variants_case1_high_cpu2_20261217.json", "## Variants on 16 variables at the full budget",
+     "`configs/tuning/case1_high.toml` before its `lr = 0.2` (per-joint gains and a diagonal Γ, 16 variables)"),
+)
 
 SWEEPS = (("sweep/case1_sweep_n10000_{}_cpu2_20261217", "Case 1 at its full horizon: the shipped `[sweep]` table",
            "configs/case1_regulation.toml"),)
@@ -846,6 +862,11 @@ def headline(heads: dict) -> str:
          link("throughput")],
         ["H100, MJX NCLPTC loop / bare `mjx.step`, batch 4 096",
          ", ".join(f"{k} {num(v, 2)}" for k, v in thr["mjx_ratio_4096"].items()), link("throughput")],
+        *([["2-core CPU, Case 1 loop at batch 1 024: block refresh on both cores (64 per call) / the shipped "
+            "law with the LU solve, one device",
+            (lambda r: f"{num(r['env_steps_per_s'])} env-steps/s, {num(r['speedup'], 2)}×")(
+                next(r for r in thr["cpu_loop"]["rows"] if r["law"] == "refresh block" and r["devices"] > 1
+                     and r["sub_batch"] == 64)), link("throughput")]] if "cpu_loop" in thr else []),
         ["real-time `update`, Case 1, 2-core CPU", f"p50 {us(rt['update']['p50_us_median'])} µs, p99 {us(rt['update']['p99_us_median'])} µs",
          link("realtime")],
         ["60 s paced at 1 kHz: Case 1 (defaults) / Panda (7 joints, prewarm `auto`)",
@@ -859,7 +880,7 @@ def headline(heads: dict) -> str:
                  link("robustness")])
     tun = heads.get("tuning", {})
     probs = [(stem, lbl) for stem, lbl in (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, 6 variables"),
-                                           ("tuning/case1_high_tune_cpu2_20261217", "Case 1, 16 variables"),
+                                           ("tuning/case1_high_lr02_tune_cpu2_20261217", "Case 1, 16 variables"),
                                            ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, 71 variables"))
              if stem in tun and "gradient" in tun[stem]["methods"] and "cma_es" in tun[stem]["methods"]]
     if probs:
