@@ -36,8 +36,9 @@ def spd_solve(A, b):
     """x = A^-1 b for symmetric positive definite A (..., n, n) and b (..., n), by an
     unrolled Cholesky factorisation A = L L^T (static n <= SPD_UNROLL_MAX_N; larger n falls
     back to jnp.linalg.solve). Differentiable in A and b. A pivot that is not positive (A not
-    positive definite to working precision) is clamped to the dtype's tiny, so the result
-    stays finite (and huge) instead of NaN: a rollout fed such a plant is flagged diverged."""
+    positive definite to working precision) is clamped to the dtype's tiny: the solve then
+    returns huge values instead of NaN (never reached with physical parameters, whose H is
+    positive definite)."""
     n = A.shape[-1]
     if n > SPD_UNROLL_MAX_N:
         return jnp.linalg.solve(A, b[..., None])[..., 0]
