@@ -423,7 +423,7 @@ def test_bad_tuning_fields_are_config_errors_before_compilation():
                        ({"checkpoint": 9}, "tuning.checkpoint"), ({"checkpoint": "deep"}, "tuning.checkpoint"),
                        ({"budget": 0.0}, "tuning.budget"), ({"horizon": 0.0505}, "tuning.horizon"),
                        ({"gamma": "full"}, "tuning.gamma"), ({"surrogate_width": 0.0}, "tuning.surrogate_width"),
-                       ({"iters": 3}, "tuning.iters")):
+                       ({"iters": 3}, "tuning.iters"), ({"patience": -1}, "tuning.patience")):
         with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
             tiny_cfg(**tun)
 
