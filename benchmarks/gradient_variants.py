@@ -57,7 +57,8 @@ def _row(label, ov, r, target, wall):
     return {"variant": label, "overrides": ov, "spent_fre": g["spent"], "train_cost": g["train_cost"],
             "heldout_cost": g["heldout"]["cost"], "heldout_violating_rollouts": g["heldout"]["violating_rollouts"],
             "reached_target_at_fre": loop.first_reaching(r["curves"]["gradient"], target),
-            "grad_fre": r["gradient"]["grad_fre"], "wall_s": wall, "gains": g["gains"]}
+            "grad_fre": r["gradient"]["grad_fre"], "wall_s": wall, "gains": g["gains"],
+            "descents": g.get("descents")}
 
 
 def run_variant(cfg_path, label, ov, budget, target, polish_lr):

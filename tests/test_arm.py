@@ -226,11 +226,27 @@ def test_forward_dynamics_against_mujoco_c(source):
         np.testing.assert_allclose(f(q, qd, tau), d.qacc, rtol=1e-8, atol=1e-8)
 
 
+def _primitives(jaxpr) -> set:
+    out = set()
+    for e in jaxpr.eqns:
+        out.add(e.primitive.name)
+        for v in e.params.values():
+            inner = getattr(v, "jaxpr", v)
+            inner = getattr(inner, "jaxpr", inner)
+            if hasattr(inner, "eqns"):
+                out |= _primitives(inner)
+    return out
+
+
 def test_spd_solve_against_numpy_and_its_gradient():
     """spd_solve against numpy's solve for n = 1..9 (9: the library-solve fallback), batched,
-    in float64 and float32; its gradient in A and b against central differences."""
+    in float64 and float32; up to 8 joints its program has no LAPACK call (no `lu`), at 9 it
+    has; its gradient in A and b (for symmetric A) against central differences."""
     from ncptc_jax.models.plants import SPD_UNROLL_MAX_N, spd_solve
 
+    for n, lapack in ((SPD_UNROLL_MAX_N, False), (SPD_UNROLL_MAX_N + 1, True)):
+        prims = _primitives(jax.make_jaxpr(spd_solve)(jnp.eye(n), jnp.ones(n)).jaxpr)
+        assert ("lu" in prims) == lapack, (n, sorted(prims))
     rng = np.random.default_rng(2)
     for n in range(1, SPD_UNROLL_MAX_N + 2):
         G = rng.normal(size=(3, n, n))

@@ -327,6 +327,12 @@ def test_gradient_restarts_from_the_next_screened_point_when_a_descent_stalls():
     while not m.done(half):
         half = m.step(prob, json.loads(json.dumps(half)))
     assert half == st
+    # X1 diverges (infinite cost): a restart never starts there, and the search still ends
+    f_div = lambda Xs: np.where(np.all(np.isclose(np.asarray(Xs), X[1]), axis=-1), np.inf, f(Xs))
+    prob = search.Problem(np.zeros(p), lambda x: x, 1, f_div, g, 2.0, float(fx[2]), seed, jnp.float64)
+    st, _ = _run(m, prob)
+    starts = {r["descent"]: r["starts"] for r in st["trace"]}
+    assert starts == {1: [1], 2: [0]} and 2 not in st["used"] and st["spent"] <= 300.0 + 1e-9
 
 
 # ----------------------------------------------------------------------------- the run

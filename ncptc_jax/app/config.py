@@ -142,7 +142,7 @@ COMMON: dict[str, dict[str, tuple]] = {
         # (and at each halving and the last), choosing among the evaluated ones
         "eval_every": ("int", 1, _rng(1, 100_000)),
         # a descent whose best training cost has not improved over `patience` evaluated
-        # iterates restarts from the best unused screened point (0: never)
+        # iterates restarts from the best unused start of finite cost (0: never)
         "patience": ("int", 0, _rng(0, 100_000)),
         "lr": ("float", 0.1, POS), "clip": ("float", 1.0, POS),
         # 'auto': forward or reverse mode by the number of variables (tune/tuner.py: plan_gradient)

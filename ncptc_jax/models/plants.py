@@ -35,10 +35,12 @@ SPD_UNROLL_MAX_N = 8
 def spd_solve(A, b):
     """x = A^-1 b for symmetric positive definite A (..., n, n) and b (..., n), by an
     unrolled Cholesky factorisation A = L L^T (static n <= SPD_UNROLL_MAX_N; larger n falls
-    back to jnp.linalg.solve). Differentiable in A and b. A pivot that is not positive (A not
-    positive definite to working precision) is clamped to the dtype's tiny: the solve then
-    returns huge values instead of NaN (never reached with physical parameters, whose H is
-    positive definite)."""
+    back to jnp.linalg.solve). The unrolled path reads A's lower triangle and diagonal only
+    (so its gradient in A lives there; A is assumed symmetric). Differentiable in A and b. A
+    pivot that is not positive (A not positive definite to working precision, never the case
+    for a physical arm's H) is clamped to the dtype's tiny, so no square root of a negative
+    number is taken; the solution then overflows, and a rollout that meets it ends
+    non-finite (its metrics say diverged)."""
     n = A.shape[-1]
     if n > SPD_UNROLL_MAX_N:
         return jnp.linalg.solve(A, b[..., None])[..., 0]

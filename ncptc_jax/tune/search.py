@@ -23,8 +23,10 @@ Methods:
     (tuner.surrogate); the training cost of each iterate is the configured controller's.
     With `patience` P > 0, a descent down to one start that has not lowered its own best
     training cost by a relative 1e-3 over P evaluated iterates has stalled: it ends, and a
-    new descent (a fresh schedule over the remaining budget) starts from the best screened
-    point no descent has started from (multi-start local search; none left: it goes on).
+    new descent (a fresh schedule over the remaining budget) starts from the best start
+    (u0 or a screened point) of finite training cost that no descent has started from
+    (multi-start local search; none left: it goes on). A non-finite iterate counts as a
+    stalled one.
   * RandomSearch ('random'): u0 + sigma N(0, I).
   * CMAES ('cma_es'): evosax's CMA-ES from u0 with step size sigma and its default
     population 4 + floor(3 ln p).
@@ -218,12 +220,13 @@ class GradientSearch:
         evaluating iteration, the training costs of their new iterates."""
         return M * prob.batch * (prob.grad_fre + (1.0 if evaluate else 0.0))
 
-    def plan(self, prob: Problem, remaining: float) -> list[int]:
+    def plan(self, prob: Problem, remaining: float, starts: int | None = None) -> list[int]:
         """The number of starts at each descent iteration that `remaining` FRE pays for:
-        `starts` for `rung` iterations, then half (rounded up), ... down to 1. Every
+        `starts` (default self.starts) for `rung` iterations, then half (rounded up), ...
+        down to 1. Every
         `eval_every`-th iteration, every halving point and the last iteration evaluate
         their iterates' training costs (`_evaluates`)."""
-        out, M, spent = [], max(1, self.starts), 0.0
+        out, M, spent = [], max(1, self.starts if starts is None else int(starts)), 0.0
         while spent + self._iter_cost(prob, M, False) <= remaining + 1e-9:  # a gradient at least
             out.append(M)
             spent += self._iter_cost(prob, M, False)
@@ -274,19 +277,17 @@ class GradientSearch:
         return self._descend(prob, st)
 
     def _start_descent(self, prob: Problem, st: dict) -> dict:
-        sched = self.plan(prob, st["budget"] - st["spent"])
-        if not sched:
-            st["phase"] = "done"
-            return st
-        # the starts: u0 and the screened points, best training cost first, none twice
+        # the starts: u0 and the screened points, best training cost first, none twice (and
+        # a restart only from a point of finite cost)
         X = np.concatenate([prob.flat0[None], np.asarray(st["screen_X"], np.float64).reshape(-1, prob.p)])
         c = np.asarray([_inf(prob.c0)] + [_inf(x) for x in st["screen_c"]])
         used = set(st.get("used", []))
-        order = np.asarray([i for i in np.argsort(c, kind="stable") if int(i) not in used][: sched[0]], int)
-        if order.size == 0:
+        free = [int(i) for i in np.argsort(c, kind="stable") if int(i) not in used and (not used or np.isfinite(c[i]))]
+        sched = self.plan(prob, st["budget"] - st["spent"], min(max(1, self.starts), max(1, len(free))))
+        if not sched or not free:
             st["phase"] = "done"
             return st
-        sched = [min(M, order.size) for M in sched]
+        order = np.asarray(free[: sched[0]], int)
         U = X[order]
         opt = self._optimizer(len(sched))
         os_ = opt.vinit(jnp.asarray(U, prob.dtype))
@@ -301,11 +302,11 @@ class GradientSearch:
         without lowering its best training cost by a relative 1e-3 (updates the count)."""
         if not self.patience or len(st["U"]) > 1:
             return False
-        c, best = float(np.min(np.asarray([_inf(x) for x in cs]))), _inf(st["desc_best"])
-        if c < best - 1e-3 * abs(best) or not math.isfinite(best):
-            st["desc_best"], st["stall"] = _fin(min(c, best)), 0
+        c, best = float(np.min(np.asarray([_inf(x) for x in cs]))), _inf(st.get("desc_best"))
+        if math.isfinite(c) and (not math.isfinite(best) or c < best - 1e-3 * abs(best)):
+            st["desc_best"], st["stall"] = c, 0
             return False
-        st["stall"] += 1
+        st["stall"] = st.get("stall", 0) + 1
         return st["stall"] >= self.patience
 
     def _opt_state(self, prob: Problem, opt, M: int, leaves):
@@ -340,10 +341,10 @@ class GradientSearch:
         if st["it"] >= len(sched):
             st["phase"] = "done"
         elif evaluate and self._stalled(st, st["last_c"]):
-            n_starts = 1 + len(st["screen_X"])
-            if len(st["used"]) < n_starts:
+            c = [_inf(prob.c0)] + [_inf(x) for x in st["screen_c"]]
+            if any(math.isfinite(x) and i not in st["used"] for i, x in enumerate(c)):
                 row["restart"] = True
-                st["phase"] = "plan"  # a new descent from the best unused screened point
+                st["phase"] = "plan"  # a new descent from the best unused start
         return st
 
 
