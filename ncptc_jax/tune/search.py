@@ -223,9 +223,8 @@ class GradientSearch:
     def plan(self, prob: Problem, remaining: float, starts: int | None = None) -> list[int]:
         """The number of starts at each descent iteration that `remaining` FRE pays for:
         `starts` (default self.starts) for `rung` iterations, then half (rounded up), ...
-        down to 1. Every
-        `eval_every`-th iteration, every halving point and the last iteration evaluate
-        their iterates' training costs (`_evaluates`)."""
+        down to 1. Every `eval_every`-th iteration, every halving point and the last
+        iteration evaluate their iterates' training costs (`_evaluates`)."""
         out, M, spent = [], max(1, self.starts if starts is None else int(starts)), 0.0
         while spent + self._iter_cost(prob, M, False) <= remaining + 1e-9:  # a gradient at least
             out.append(M)
