@@ -68,20 +68,13 @@ def _lu_solve(A, b):
     return jnp.linalg.solve(A, b[..., None])[..., 0]
 
 
-def _forward_dynamics_with(solve):
-    def fd(arm, theta, q, qd, tau):
-        return solve(arm.mass_matrix(theta, q), tau - arm.bias(theta, q, qd))
-
-    return fd
-
-
 def compiled(over, solve, batch, steps, devices=1, sub_batch=0):
     """The compiled batched rollout of Case 1 with `over` and the plant's solve `solve`
     (None: the library's), sub_batch rollouts at a time (0: one vmapped batch), on one
     device or shard-mapped over the first `devices`."""
-    saved = plants.forward_dynamics
+    saved = plants.spd_solve
     if solve is not None:
-        plants.forward_dynamics = _forward_dynamics_with(solve)  # looked up when traced
+        plants.spd_solve = solve  # looked up by plants.forward_dynamics when traced
     try:
         cfg = bench.bench_config("case1_regulation", steps, **{"plant.kind": "closed_form", **over})
         b = build.build(cfg)
@@ -96,7 +89,7 @@ def compiled(over, solve, batch, steps, devices=1, sub_batch=0):
         f = g.lower(p).compile()
         return f, p, time.perf_counter() - t0
     finally:
-        plants.forward_dynamics = saved
+        plants.spd_solve = saved
 
 
 def main(argv=None):

@@ -413,13 +413,13 @@ def page_throughput(pg: Page) -> dict:
         js = pg.json(rel)
         rows = [[r["law"] + (f" (`{', '.join(f'{k} = {json.dumps(v)}' for k, v in r['overrides'].items())}`)"
                              if r["overrides"] else ""),
-                 r["solve"], integer(r.get("devices", 1)),
-                 integer(r["sub_batch"]) if r.get("sub_batch") else f"{integer(r['batch'])} (one vmapped batch)",
+                 r["solve"], integer(r["devices"]),
+                 integer(r["sub_batch"]) if r["sub_batch"] else f"{integer(r['batch'])} (one vmapped batch)",
                  num(r["env_steps_per_s"]), num(r["speedup"], 3)] for r in js["rows"]]
         pg.add("## CPU: where a step of the batched Case 1 loop goes",
                f"`python benchmarks/cpu_loop.py`, {pg.host_date(rel)}: batch {integer(js['rows'][0]['batch'])}, "
                f"{integer(js['rows'][0]['steps'])} steps, metrics only, closed-form plant, the host split into "
-               f"{integer(js.get('host_devices', 1))} JAX devices; variants interleaved in one process, the "
+               f"{integer(js['host_devices'])} JAX devices; variants interleaved in one process, the "
                "best of three runs; ratio to the shipped law as one vmapped batch on one device with the plant "
                "solved by `jnp.linalg.solve` (LU), the library's loop before `plants.spd_solve`. The run "
                "before spd_solve, with the LU solve throughout: `throughput/cpu_loop_case1_cpu2_20261217.json`.",
@@ -736,6 +736,7 @@ def page_tuning(pg: Page) -> dict:
                       "held-out violating rollouts", "FRE at which it reached the target", "gradient FRE"], rows))
         heads.setdefault("variants", js)
     return heads
+
 
 VARIANT_FILES = (
     ("tuning/gradient_variants_case1_cpu2_20261217.json", "## Variants of the gradient tuner at a third of the budget",

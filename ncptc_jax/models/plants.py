@@ -25,10 +25,9 @@ class RigidState(NamedTuple):
 
 # Up to this many joints the plant solves H qdd = rhs by an unrolled Cholesky factorisation
 # in plain jnp; above it by jnp.linalg.solve. Why: on a CPU, jnp.linalg.solve of a batch of
-# small matrices is one LAPACK call per matrix outside XLA's fusions (and, in batched
-# shard-mapped rollouts, one of the library calls that jaxlib 0.10's CPU runtime can
-# deadlock on), while the unrolled factorisation is a few dozen fused elementwise ops over
-# the batch. The cost of unrolling grows as n^3, so large n keeps the library solve.
+# small matrices is one LAPACK call per matrix outside XLA's fusions, while the unrolled
+# factorisation is a few dozen fused elementwise ops over the batch. The cost of unrolling
+# grows as n^3, so large n keeps the library solve.
 SPD_UNROLL_MAX_N = 8
 
 
@@ -38,9 +37,8 @@ def spd_solve(A, b):
     back to jnp.linalg.solve). The unrolled path reads A's lower triangle and diagonal only
     (so its gradient in A lives there; A is assumed symmetric). Differentiable in A and b. A
     pivot that is not positive (A not positive definite to working precision, never the case
-    for a physical arm's H) is clamped to the dtype's tiny, so no square root of a negative
-    number is taken; the solution then overflows, and a rollout that meets it ends
-    non-finite (its metrics say diverged)."""
+    for a physical arm's H) is clamped to the dtype's tiny rather than taking the square root
+    of a negative number; the solution is then meaningless (huge or non-finite)."""
     n = A.shape[-1]
     if n > SPD_UNROLL_MAX_N:
         return jnp.linalg.solve(A, b[..., None])[..., 0]

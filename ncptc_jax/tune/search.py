@@ -275,13 +275,19 @@ class GradientSearch:
             return self._start_descent(prob, st)
         return self._descend(prob, st)
 
+    @staticmethod
+    def _free_starts(prob: Problem, st: dict) -> list[int]:
+        """Indices into [u0, screened points] a descent may start from, best training cost
+        first: none twice, and a restart only from a point of finite cost."""
+        c = np.asarray([_inf(prob.c0)] + [_inf(x) for x in st["screen_c"]])
+        used = set(st.get("used", []))
+        return [int(i) for i in np.argsort(c, kind="stable") if int(i) not in used and (not used or np.isfinite(c[i]))]
+
     def _start_descent(self, prob: Problem, st: dict) -> dict:
-        # the starts: u0 and the screened points, best training cost first, none twice (and
-        # a restart only from a point of finite cost)
         X = np.concatenate([prob.flat0[None], np.asarray(st["screen_X"], np.float64).reshape(-1, prob.p)])
         c = np.asarray([_inf(prob.c0)] + [_inf(x) for x in st["screen_c"]])
         used = set(st.get("used", []))
-        free = [int(i) for i in np.argsort(c, kind="stable") if int(i) not in used and (not used or np.isfinite(c[i]))]
+        free = self._free_starts(prob, st)
         sched = self.plan(prob, st["budget"] - st["spent"], min(max(1, self.starts), max(1, len(free))))
         if not sched or not free:
             st["phase"] = "done"
@@ -340,8 +346,7 @@ class GradientSearch:
         if st["it"] >= len(sched):
             st["phase"] = "done"
         elif evaluate and self._stalled(st, st["last_c"]):
-            c = [_inf(prob.c0)] + [_inf(x) for x in st["screen_c"]]
-            if any(math.isfinite(x) and i not in st["used"] for i, x in enumerate(c)):
+            if self._free_starts(prob, st):
                 row["restart"] = True
                 st["phase"] = "plan"  # a new descent from the best unused start
         return st
