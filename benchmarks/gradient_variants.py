@@ -49,6 +49,21 @@ VARIANTS = (  # (label, overrides of the [tuning] table)
     ("lr 0.2, surrogate width 0.2", {"lr": 0.2, "surrogate_width": 0.2}),
     ("restart after 3 stalled evaluations", {"patience": 3}),
     ("restart after 3 stalled evaluations; surrogate width 0.2", {"patience": 3, "surrogate_width": 0.2}),
+    ("reverse mode", {"grad_mode": "reverse"}),
+    ("surrogate width 0.1", {"surrogate_width": 0.1}),
+    ("reverse mode, lr 0.2, surrogate width 0.2", {"grad_mode": "reverse", "lr": 0.2, "surrogate_width": 0.2}),
+    ("reverse mode, lr 0.2, surrogate width 0.1", {"grad_mode": "reverse", "lr": 0.2, "surrogate_width": 0.1}),
+    ("surrogate width 0.1, lr 0.3", {"surrogate_width": 0.1, "lr": 0.3}),
+    ("reverse mode, surrogate width 0.1, lr 0.3", {"grad_mode": "reverse", "surrogate_width": 0.1, "lr": 0.3}),
+    ("reverse mode, surrogate width 0.1, lr 0.3, 16 screened", {"grad_mode": "reverse", "surrogate_width": 0.1, "lr": 0.3, "screen": 16}),
+    ("reverse mode, surrogate width 0.1, lr 0.5, 16 screened", {"grad_mode": "reverse", "surrogate_width": 0.1, "lr": 0.5, "screen": 16}),
+    ("reverse mode, surrogate width 0.1, lr 0.5", {"grad_mode": "reverse", "surrogate_width": 0.1, "lr": 0.5}),
+    ("reverse mode, surrogate width 0.05, lr 0.3, 16 screened", {"grad_mode": "reverse", "surrogate_width": 0.05, "lr": 0.3, "screen": 16}),
+    ("reverse mode, surrogate width 0.1, lr 0.3, restart after 3 stalled evaluations", {"grad_mode": "reverse", "surrogate_width": 0.1, "lr": 0.3, "patience": 3}),
+    ("reverse mode, surrogate width 0.5 then 0.1", {"grad_mode": "reverse", "surrogate_width": [0.5, 0.1]}),
+    ("reverse mode, surrogate width 0.5 then 0.1, lr 0.2", {"grad_mode": "reverse", "surrogate_width": [0.5, 0.1], "lr": 0.2}),
+    ("reverse mode, surrogate width 0.5, 0.2 then 0.1, lr 0.2", {"grad_mode": "reverse", "surrogate_width": [0.5, 0.2, 0.1], "lr": 0.2}),
+    ("reverse mode, surrogate width 0.5 then 0.1, lr 0.3", {"grad_mode": "reverse", "surrogate_width": [0.5, 0.1], "lr": 0.3}),
 )
 
 

@@ -4,6 +4,7 @@ search methods on known problems, budget accounting, resume, and the written out
 import copy
 import json
 import math
+import re
 
 import jax
 import jax.flatten_util
@@ -17,9 +18,10 @@ from ncptc_jax.sim import rollout
 from ncptc_jax.tune import loop, search, tuner
 
 
-def tiny_cfg(**tun):
+def tiny_cfg(nclptc=None, **tun):
     raw = copy.deepcopy(raw_config())
     raw["run"]["dtype"] = "float64"
+    raw["nclptc"].update(nclptc or {})
     raw["tuning"] = {"budget": 24.0, "batch": 2, "heldout": 2, "horizon": 0.05, "screen": 2, "grad_cost": 3.0,
                      "grad_mode": "reverse", **tun}
     cfg = validate(raw)
@@ -335,6 +337,52 @@ def test_gradient_restarts_from_the_next_screened_point_when_a_descent_stalls():
     assert starts == {1: [1], 2: [0]} and 2 not in st["used"] and st["spent"] <= 300.0 + 1e-9
 
 
+def test_a_surrogate_continuation_gives_each_stage_its_share_of_a_descent_and_resumes():
+    """stages = 2: the first half of a descent's iterations take the stage-0 gradient, the
+    rest the stage-1 one (here a quadratic's gradient towards another target, so the
+    stage a step used is visible in where the search ends), and an interrupted search
+    resumes to the same."""
+    p = 2
+    a, b = np.array([0.9, 0.1]), np.array([0.5, 0.5])
+    f = lambda X: np.sum((np.asarray(X) - b) ** 2, axis=-1)
+    calls = []
+    def g(X, stage):
+        calls.append(stage)
+        X = np.asarray(X)
+        return f(X), 2.0 * (X - (a if stage == 0 else b))
+    prob = search.Problem(np.zeros(p), lambda x: x, 1, f, g, 2.0, float(f(np.zeros((1, p)))[0]), 3,
+                          jnp.float64, stages=2)
+    m = search.GradientSearch(400.0, 0.2, 10.0, screen=0, lr_floor=0.01)
+    st, n = _run(m, prob)
+    T = len(st["schedule"])
+    assert [r["stage"] for r in st["trace"]] == [0] * ((T + 1) // 2) + [1] * (T // 2) and calls == [r["stage"] for r in st["trace"]]
+    assert st["best_train"] < 1e-3  # the last stage's gradient leads to f's minimum
+    half, _ = _run(m, prob, stop_at=n // 2)
+    while not m.done(half):
+        half = m.step(prob, json.loads(json.dumps(half)))
+    assert half == st
+    # one stage: grad is called with X alone, as before
+    one = search.Problem(np.zeros(p), lambda x: x, 1, f, lambda X: g(X, 1), 2.0, prob.c0, 3, jnp.float64)
+    assert _run(m, one)[0]["best_train"] < 1e-3
+
+
+@pytest.mark.slow
+def test_surrogate_stages_are_the_single_width_surrogates():
+    """With surrogate_width = [0.5, 0.1] the gradient at stage 1 is the one a run of width
+    0.1 alone follows, stage 0 the one of width 0.5; the two differ (a boundary layer wide
+    enough for this short rollout's zeta/delta to enter softsat's transitions)."""
+    kw = dict(nclptc={"delta": 0.5}, horizon=0.2)
+    s2 = loop.setup(tiny_cfg(surrogate_width=[0.5, 0.1], **kw))
+    u0 = _u0(s2)
+    x = jax.flatten_util.ravel_pytree(u0)[0][None]
+    ev2 = loop.evaluators(s2, u0)
+    assert loop.surrogate_widths(s2.cfg["tuning"]) == [0.5, 0.1]
+    for stage, w in ((0, 0.5), (1, 0.1)):
+        ev1 = loop.evaluators(loop.setup(tiny_cfg(surrogate_width=w, **kw)), u0)
+        np.testing.assert_allclose(ev2.grad(x, stage)[1], ev1.grad(x)[1], rtol=1e-12, atol=0)
+    assert not np.allclose(ev2.grad(x, 0)[1], ev2.grad(x, 1)[1], rtol=1e-2, atol=0)
+
+
 # ----------------------------------------------------------------------------- the run
 @pytest.fixture(scope="module")
 def tiny_run():
@@ -429,8 +477,11 @@ def test_bad_tuning_fields_are_config_errors_before_compilation():
                        ({"checkpoint": 9}, "tuning.checkpoint"), ({"checkpoint": "deep"}, "tuning.checkpoint"),
                        ({"budget": 0.0}, "tuning.budget"), ({"horizon": 0.0505}, "tuning.horizon"),
                        ({"gamma": "full"}, "tuning.gamma"), ({"surrogate_width": 0.0}, "tuning.surrogate_width"),
-                       ({"iters": 3}, "tuning.iters"), ({"patience": -1}, "tuning.patience")):
-        with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+                       ({"iters": 3}, "tuning.iters"), ({"patience": -1}, "tuning.patience"),
+                       ({"surrogate_width": [0.5, 1.5]}, "tuning.surrogate_width[1]"),
+                       ({"surrogate_width": [0.5] * 9}, "tuning.surrogate_width"),
+                       ({"surrogate_width": []}, "tuning.surrogate_width")):
+        with pytest.raises(ConfigError, match=re.escape(field)):
             tiny_cfg(**tun)
 
 

@@ -153,7 +153,9 @@ COMMON: dict[str, dict[str, tuple]] = {
         # FRE of one gradient per batch member; 0: measured in the run (loop.calibrate)
         "grad_cost": ("float", 0.0, _rng(0.0, 1e4)),
         "grad_surrogate": ("str", "softsat", ("softsat", "tanh", "none")),
-        "surrogate_width": ("float", 0.5, _rng(0.0, 1.0, True)),
+        # its half-width; a list narrows it in stages over each descent (equal shares of the
+        # descent's iterations, in order): a wide switch is smooth, a narrow one close to sat
+        "surrogate_width": ("float_or_vec", 0.5, _rng(0.0, 1.0, True)),
         # the black boxes' step size in the same coordinates (random search u0 + sigma N(0, I),
         # CMA-ES's initial sigma)
         "sigma": ("float", 0.7, POS),
@@ -610,12 +612,19 @@ def _check_sweep(c: dict) -> None:
 TUNING_METHODS = ("gradient", "random", "cma_es")
 
 
+MAX_SURROGATE_STAGES = 8
+
+
 def _check_tuning(tc: dict) -> None:
     ms = tc["methods"]
     if not isinstance(ms, list) or not ms or not all(isinstance(m, str) and m in TUNING_METHODS for m in ms) \
             or len(set(ms)) != len(ms):
         raise ConfigError("tuning.methods", f"{ms!r}: must be a non-empty list of distinct names from "
                           f"{list(TUNING_METHODS)}")
+    w = np.atleast_1d(tc["surrogate_width"])
+    if w.size > MAX_SURROGATE_STAGES:
+        raise ConfigError("tuning.surrogate_width", f"{w.size} widths: at most {MAX_SURROGATE_STAGES} stages "
+                          "(one compiled gradient program each)")
     ck = tc["checkpoint"]
     if not (ck == "auto" or (isinstance(ck, int) and not isinstance(ck, bool) and 1 <= ck <= 4)):
         raise ConfigError("tuning.checkpoint", f"{ck!r}: must be 'auto' or an integer depth in [1, 4]")

@@ -165,8 +165,8 @@ class Evaluators(NamedTuple):
 
     train1: Callable      # x -> training cost
     train: Callable       # X (k, p) -> (k,) training costs
-    grad: Callable        # X (k, p) -> ((k,) surrogate costs, (k, p) gradients)
-    grad1: Callable       # x -> (value, aux, grad) of the surrogate
+    grad: Callable        # X (k, p), stage -> ((k,) surrogate costs, (k, p) gradients) at that stage's width
+    grad1: Callable       # x -> (value, aux, grad) of the first stage's surrogate
     heldout: Callable     # x -> (cost, (terms, metrics)) on the held-out batch
     plan: tuner.GradientPlan
 
@@ -202,13 +202,14 @@ def evaluators(s: Setup, u0) -> Evaluators:
     """The programs of the setup's tuning problem in the variables of u0 (a pytree)."""
     tc = s.cfg["tuning"]
     scn, name, spec = s.built.scenario, s.name, s.spec
-    gscn = tuner.surrogate(scn, tc["grad_surrogate"], tc["surrogate_width"])
+    gscns = [tuner.surrogate(scn, tc["grad_surrogate"], float(w)) for w in surrogate_widths(tc)]
     leaves, treedef = jax.tree_util.tree_flatten(u0)
     shapes = tuple(tuple(np.shape(x)) for x in leaves)
     p = int(sum(np.prod(sh) for sh in shapes))
     one = jax.tree_util.tree_map(lambda x: x[0], s.train.params)
-    plan = tuner.plan_gradient(gscn, one, tc["batch"], p, tc["grad_mode"], tc["checkpoint"], tc["grad_memory_mb"])
-    P = _programs(scn, gscn, spec, name, plan.levels, plan.mode, treedef, shapes)
+    plan = tuner.plan_gradient(gscns[0], one, tc["batch"], p, tc["grad_mode"], tc["checkpoint"], tc["grad_memory_mb"])
+    Ps = [_programs(scn, g, spec, name, plan.levels, plan.mode, treedef, shapes) for g in gscns]
+    P = Ps[0]
     tr, ho, dt = s.train, s.held, s.built.dtype
     train1 = lambda x: P["train1"](x, tr)
     grad1 = lambda x: P["grad1"](x, tr)
@@ -219,15 +220,21 @@ def evaluators(s: Setup, u0) -> Evaluators:
             return np.asarray([float(train1(x)) for x in X])
         return np.asarray(P["chunked"](X, tr), np.float64)
 
-    def grad(X):
+    def grad(X, stage: int = 0):
         X = jnp.asarray(np.asarray(X), dt)
+        Q = Ps[stage]
         if X.shape[0] == 1:
-            v, _, g = grad1(X[0])
+            v, _, g = Q["grad1"](X[0], tr)
             return np.asarray(v, np.float64)[None], np.asarray(g, np.float64)[None]
-        v, g = P["gmany"](X, tr)
+        v, g = Q["gmany"](X, tr)
         return np.asarray(v, np.float64), np.asarray(g, np.float64)
 
     return Evaluators(train1, train, grad, grad1, lambda x: P["heldout"](x, ho), plan)
+
+
+def surrogate_widths(tc) -> list[float]:
+    """tuning.surrogate_width as the list of its stages' widths (one number: one stage)."""
+    return [float(w) for w in np.atleast_1d(np.asarray(tc["surrogate_width"], np.float64))]
 
 
 def calibrate(ev: Evaluators, flat0, tc) -> dict:
@@ -351,7 +358,7 @@ def run_tuning(cfg, *, checkpoint: Checkpoint | None = None, resume: bool = Fals
         state["calibration"] = calibrate(ev, flat0, tc)
     cal = state["calibration"]
     prob = search.Problem(np.asarray(flat0), unravel, tc["batch"], ev.train, ev.grad, cal["grad_fre"] or 0.0,
-                          cal["c0"], tc["seed"], b.dtype)
+                          cal["c0"], tc["seed"], b.dtype, stages=len(surrogate_widths(tc)))
     h0 = _heldout_summary(ev, flat0, spec)
     save = (lambda: checkpoint.save(state)) if checkpoint is not None else (lambda: None)
     for method in methods_from(tc, budget):
@@ -405,7 +412,7 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
         "controller": name, "config": s.cfg.get("_path"), "device": str(jax.devices()[0].device_kind),
         "variables": int(flat0.size), "tunable": names, "budget_fre": budget,
         "gradient": {"mode": ev.plan.mode, "checkpoint_levels": ev.plan.levels, "residual_mb": ev.plan.residual_mb,
-                     "why": ev.plan.why, "surrogate": tc["grad_surrogate"], "surrogate_width": tc["surrogate_width"],
+                     "why": ev.plan.why, "surrogate": tc["grad_surrogate"], "surrogate_width": tuner.as_number(tc["surrogate_width"]),
                      **state["calibration"]},
         "cost_weights": {k: getattr(spec, k) for k in ("w_ise", "w_effort", "w_tv", "w_barrier", "w_param", "w_violation")},
         "initial": {"train_cost": state["calibration"]["c0"], "heldout": h0,

@@ -20,7 +20,9 @@ Methods:
     points at once (one vmapped gradient program), keeping the better half every `rung`
     iterations (successive halving) down to one, with a cosine schedule over the
     iterations the budget pays for. Gradients are those of the surrogate controller
-    (tuner.surrogate); the training cost of each iterate is the configured controller's.
+    (tuner.surrogate; with Problem.stages > 1 a continuation of surrogates, each taking an
+    equal share of a descent's iterations in order); the training cost of each iterate is
+    the configured controller's.
     With `patience` P > 0, a descent down to one start that has not lowered its own best
     training cost by a relative 1e-3 over P evaluated iterates has stalled: it ends, and a
     new descent (a fresh schedule over the remaining budget) starts from the best start
@@ -57,12 +59,15 @@ class Problem:
 
     flat0: (p,) u0 as a flat vector; unravel: flat -> u pytree; batch: B;
     train_cost(X (k, p)) -> (k,) training costs of the controller as configured;
-    grad(X (k, p)) -> ((k,) surrogate costs, (k, p) gradients);
-    grad_fre: FRE of one start's gradient per batch member; c0: the training cost of u0;
-    seed: of every method's randomness; dtype: the run's (optimiser states are kept in it)."""
+    grad(X (k, p)) -> ((k,) surrogate costs, (k, p) gradients), or with stages > 1
+    grad(X, stage) for stage in [0, stages), the surrogate of that stage (a continuation:
+    GradientSearch gives each stage an equal share of a descent's iterations, in order);
+    grad_fre: FRE of one start's gradient per batch member (the same at every stage); c0:
+    the training cost of u0; seed: of every method's randomness; dtype: the run's
+    (optimiser states are kept in it)."""
 
     def __init__(self, flat0, unravel, batch: int, train_cost: Callable, grad: Callable, grad_fre: float, c0: float,
-                 seed: int, dtype=jnp.float32):
+                 seed: int, dtype=jnp.float32, stages: int = 1):
         self.flat0 = np.asarray(flat0, np.float64)
         self.unravel = unravel
         self.batch = batch
@@ -72,6 +77,11 @@ class Problem:
         self.c0 = float(c0)
         self.seed = int(seed)
         self.dtype = dtype
+        self.stages = max(1, int(stages))
+
+    def gradient(self, X, stage: int = 0):
+        """grad at a stage (the only one when stages == 1)."""
+        return self.grad(X) if self.stages == 1 else self.grad(X, stage)
 
     @property
     def p(self) -> int:
@@ -330,11 +340,14 @@ class GradientSearch:
             M = U.shape[0]
         opt = self._optimizer(len(sched))
         os_ = self._opt_state(prob, opt, M, st["opt"])
-        V, G = prob.grad(U)
+        stage = min(prob.stages - 1, it * prob.stages // len(sched))
+        V, G = prob.gradient(U, stage)
         upd, os_ = opt.vupdate(jnp.asarray(G, prob.dtype), os_, jnp.asarray(U, prob.dtype))
         U = U + np.asarray(upd, np.float64)
         evaluate = self._evaluates(sched, it)
         row = {"it": it, "descent": st.get("descents", 1), "starts": st["start_ids"], "surrogate": [_fin(v) for v in V]}
+        if prob.stages > 1:
+            row["stage"] = stage
         if evaluate:  # the new iterates' training costs (the controller as configured)
             cs = np.asarray(prob.train_cost(U), np.float64)
             _offer(st, U, cs)

@@ -27,7 +27,11 @@ of the gains is a sawtooth at fine scale and the exact pathwise derivative is th
 one tooth, not of the trend (`benchmarks/tuning_gradients.py` measures both). The tuner
 follows the gradient of the same controller with sat replaced by a smooth switch
 ('softsat', C^1, of half-width `tuning.surrogate_width`), while every cost it compares,
-the held-out check and the black boxes evaluate the controller as configured (sat).
+the held-out check and the black boxes evaluate the controller as configured (sat). The
+controller's reference acceleration is the time derivative of its reference velocity,
+sat's derivative included, so a surrogate changes the closed loop, not only its gradient:
+a wide switch is smooth but moves the optimum, a narrow one is close to sat but ripples
+like it. A list of widths (a continuation, `loop.surrogate_widths`) narrows it in stages.
 """
 from __future__ import annotations
 
