@@ -561,8 +561,11 @@ def page_robustness(pg: Page) -> dict:
 # the tuning studies (docs/tuning.md): (result file stem, title, the config that ran it)
 TUNES = (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, the shipped table: 6 variables",
           "configs/case1_regulation.toml"),
-         ("tuning/case1_high_lr02_tune_cpu2_20261217", "Case 1, per-joint gains and a diagonal Gamma: 16 variables",
+         ("tuning/case1_high_stages_tune_cpu2_20261218", "Case 1, per-joint gains and a diagonal Gamma: 16 variables",
           "configs/tuning/case1_high.toml"),
+         ("tuning/case1_high_lr02_tune_cpu2_20261217",
+          "Case 1, 16 variables, one surrogate width (before the config's surrogate_width = [0.5, 0.1])",
+          "configs/tuning/case1_high.toml with tuning.surrogate_width = 0.5"),
          ("tuning/case1_high_tune_cpu2_20261217",
           "Case 1, 16 variables, the gradient tuner's step at the shipped 0.1 (before the config's lr = 0.2)",
           "configs/tuning/case1_high.toml with tuning.lr = 0.1"),
@@ -709,6 +712,30 @@ def page_tuning(pg: Page) -> dict:
                "sat controller.",
                table(["point", "variables", "training cost", "h", "surrogate: cosine", "surrogate: norm ratio",
                       "exact: cosine", "exact: norm ratio"], rows))
+    rel = "tuning/surrogate_width_case1_cpu2_20261218.json"
+    if rel in pg.manifest:
+        js = pg.json(rel)
+        rows = []
+        for pt, r in js["points"].items():
+            label = ("the configured gains" if pt == "u0" else
+                     f"{METHOD_NAMES.get(pt.rsplit(':', 1)[1], pt)}'s selected gains")
+            for key, v in r["surrogates"].items():
+                rows.append([label, num(r["train_cost"], 4), key, pct(v["bias"], 2), num(v["cosine"], 3),
+                             num(v["norm_ratio"], 2)])
+        pg.add("## The surrogate's width",
+               f"{pg.host_date(rel)}. The shipped Case 1 table (6 variables), at the configured gains and at the "
+               "gradient tuner's and CMA-ES's selected gains of the 6-variable tune above: the surrogate's "
+               "training cost against the sat controller's (bias) and the cosine between its pathwise gradient "
+               f"and the trend of the sat controller's cost (central differences over ±{num(js['h'])} in the log "
+               "coordinates), for softsat of each half-width and for sat's own pathwise gradient.",
+               table(["point", "training cost (sat)", "gradient of", "cost bias", "cosine with the trend",
+                      "norm ratio"], rows))
+        ln = js["line"]
+        keys = [k for k in ln if k not in ("from", "to", "t")]
+        pg.add("Along the segment from the gradient tuner's selected gains (t = 0) to CMA-ES's (t = 1), "
+               "extended past them: the training cost of the sat controller and of each surrogate.",
+               table(["t"] + keys, [[num(t, 2)] + [num(ln[k][i], 5) for k in keys] for i, t in enumerate(ln["t"])]))
+        heads["surrogate_width"] = js
     for rel, title, what in VARIANT_FILES:
         if rel not in pg.manifest:
             continue
@@ -746,6 +773,13 @@ VARIANT_FILES = (
      "The shipped Case 1 scalar table (6 variables)"),
     ("tuning/gradient_variants_case1_high_cpu2_20261217.json", "## Variants on 16 variables at the full budget",
      "`configs/tuning/case1_high.toml` before its `lr = 0.2` (per-joint gains and a diagonal Γ, 16 variables)"),
+    ("tuning/gradient_variants_surrogate_case1_cpu2_20261218.json",
+     "## The surrogate's width and the gradient mode at a third of the budget",
+     "The shipped Case 1 scalar table (6 variables)"),
+    ("tuning/gradient_variants_surrogate_case1_high_cpu2_20261218.json",
+     "## One surrogate width or a continuation on 16 variables at the full budget",
+     "`configs/tuning/case1_high.toml` (per-joint gains and a diagonal Γ, 16 variables; the shipped row narrows "
+     "the surrogate from 0.5 to 0.1)"),
 )
 
 SWEEPS = (("sweep/case1_sweep_n10000_{}_cpu2_20261217", "Case 1 at its full horizon: the shipped `[sweep]` table",
@@ -881,7 +915,7 @@ def headline(heads: dict) -> str:
                  link("robustness")])
     tun = heads.get("tuning", {})
     probs = [(stem, lbl) for stem, lbl in (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, 6 variables"),
-                                           ("tuning/case1_high_lr02_tune_cpu2_20261217", "Case 1, 16 variables"),
+                                           ("tuning/case1_high_stages_tune_cpu2_20261218", "Case 1, 16 variables"),
                                            ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, 71 variables"))
              if stem in tun and "gradient" in tun[stem]["methods"] and "cma_es" in tun[stem]["methods"]]
     if probs:
