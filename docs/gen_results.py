@@ -559,8 +559,11 @@ def page_robustness(pg: Page) -> dict:
 
 
 # the tuning studies (docs/tuning.md): (result file stem, title, the config that ran it)
-TUNES = (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, the shipped table: 6 variables",
+TUNES = (("tuning/case1_scalar_stages_tune_cpu2_20261218", "Case 1, the shipped table: 6 variables",
           "configs/case1_regulation.toml"),
+         ("tuning/case1_scalar_tune_cpu2_20261217",
+          "Case 1, 6 variables, before the table's lr = 0.2 and surrogate_width = [0.5, 0.1]",
+          "configs/case1_regulation.toml with tuning.lr = 0.1, tuning.surrogate_width = 0.5"),
          ("tuning/case1_high_stages_tune_cpu2_20261218", "Case 1, per-joint gains and a diagonal Gamma: 16 variables",
           "configs/tuning/case1_high.toml"),
          ("tuning/case1_high_lr02_tune_cpu2_20261217",
@@ -723,8 +726,9 @@ def page_tuning(pg: Page) -> dict:
                 rows.append([label, num(r["train_cost"], 4), key, pct(v["bias"], 2), num(v["cosine"], 3),
                              num(v["norm_ratio"], 2)])
         pg.add("## The surrogate's width",
-               f"{pg.host_date(rel)}. The shipped Case 1 table (6 variables), at the configured gains and at the "
-               "gradient tuner's and CMA-ES's selected gains of the 6-variable tune above: the surrogate's "
+               f"{pg.host_date(rel)}. The Case 1 scalar table (6 variables), at the configured gains and at the "
+               "gradient tuner's and CMA-ES's selected gains of `case1_scalar_tune_cpu2_20261217.json` (the tune "
+               "with one surrogate width, 0.5, above): the surrogate's "
                "training cost against the sat controller's (bias) and the cosine between its pathwise gradient "
                f"and the trend of the sat controller's cost (central differences over ±{num(js['h'])} in the log "
                "coordinates), for softsat of each half-width and for sat's own pathwise gradient.",
@@ -767,15 +771,16 @@ def page_tuning(pg: Page) -> dict:
 
 VARIANT_FILES = (
     ("tuning/gradient_variants_case1_cpu2_20261217.json", "## Variants of the gradient tuner at a third of the budget",
-     "The shipped Case 1 scalar table (6 variables)"),
+     "The Case 1 scalar table as it was then (6 variables; lr 0.1, one surrogate width 0.5)"),
     ("tuning/gradient_variants_restarts_case1_cpu2_20261217.json",
      "## More variants at a third of the budget: no screening, restarts",
-     "The shipped Case 1 scalar table (6 variables)"),
+     "The Case 1 scalar table as it was then (6 variables; lr 0.1, one surrogate width 0.5)"),
     ("tuning/gradient_variants_case1_high_cpu2_20261217.json", "## Variants on 16 variables at the full budget",
      "`configs/tuning/case1_high.toml` before its `lr = 0.2` (per-joint gains and a diagonal Γ, 16 variables)"),
     ("tuning/gradient_variants_surrogate_case1_cpu2_20261218.json",
      "## The surrogate's width and the gradient mode at a third of the budget",
-     "The shipped Case 1 scalar table (6 variables)"),
+     "The Case 1 scalar table before its `lr = 0.2` and `surrogate_width = [0.5, 0.1]` (6 variables; the "
+     "shipped row is lr 0.1, one width 0.5)"),
     ("tuning/gradient_variants_surrogate_case1_high_cpu2_20261218.json",
      "## One surrogate width or a continuation on 16 variables at the full budget",
      "`configs/tuning/case1_high.toml` (per-joint gains and a diagonal Γ, 16 variables; the shipped row narrows "
@@ -914,7 +919,7 @@ def headline(heads: dict) -> str:
     rows.append(["one step off the shipped cases (16 variants)", f"{ok} / {len(sweep)} runs finite and inside the bounds at the end",
                  link("robustness")])
     tun = heads.get("tuning", {})
-    probs = [(stem, lbl) for stem, lbl in (("tuning/case1_scalar_tune_cpu2_20261217", "Case 1, 6 variables"),
+    probs = [(stem, lbl) for stem, lbl in (("tuning/case1_scalar_stages_tune_cpu2_20261218", "Case 1, 6 variables"),
                                            ("tuning/case1_high_stages_tune_cpu2_20261218", "Case 1, 16 variables"),
                                            ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, 71 variables"))
              if stem in tun and "gradient" in tun[stem]["methods"] and "cma_es" in tun[stem]["methods"]]
