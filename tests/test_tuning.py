@@ -146,6 +146,34 @@ def test_plan_picks_the_mode_by_variables_and_the_depth_by_memory():
     assert tuner.plan_gradient(scn, one, 2, 70, "forward", 3, 1.0).mode == "forward"
     with pytest.raises(ValueError, match="grad mode"):
         tuner.plan_gradient(scn, one, 2, 6, "sideways")
+    # the close calls that a run measures: within MEASURE_BOTH_WITHIN, and only for 'auto'
+    est = lambda p_: (1 + tuner.FORWARD_PER_VARIABLE * p_, tuner.REVERSE_BASE)
+    for p_ in (1, 2, 6, 16, 70):
+        f, r = est(p_)
+        assert tuner.plan_gradient(scn, one, 2, p_, "auto", 1, 1e6).close_call() == \
+            (max(f, r) < tuner.MEASURE_BOTH_WITHIN * min(f, r))
+    assert tuner.plan_gradient(scn, one, 2, 6, "auto", 1, 1e6).close_call()
+    assert not tuner.plan_gradient(scn, one, 2, 6, "reverse", 1, 1e6).close_call()
+
+
+@pytest.mark.slow
+def test_auto_mode_measures_both_where_the_model_is_close_and_a_resumed_run_keeps_the_choice():
+    """grad_mode = 'auto' at 6 variables (a close call of the cost model): the calibration
+    times both gradients, the run takes the cheaper, tuning.json says so; a run resumed
+    from its checkpoint keeps that mode and measures nothing again."""
+    cfg = tiny_cfg(grad_mode="auto", grad_cost=0.0, methods=["gradient"])
+    ck = MemoryCheckpoint(stop_after=3)
+    with pytest.raises(KeyboardInterrupt):
+        loop.run_tuning(cfg, checkpoint=ck)
+    cal = ck.state["calibration"]
+    m = cal["measured_modes"]
+    assert set(m) == {"forward", "reverse"} and cal["mode"] == min(m, key=m.get)
+    assert cal["grad_fre"] == pytest.approx(m[cal["mode"]])
+    ck.stop_after = None
+    res = loop.run_tuning(cfg, checkpoint=ck, resume=True)
+    assert res["gradient"]["mode"] == cal["mode"] and res["gradient"]["measured_modes"] == m
+    assert "both modes were measured" in res["gradient"]["why"]
+    assert ck.state["calibration"] == cal
 
 
 # ----------------------------------------------------------------------------- tuning maps

@@ -145,19 +145,19 @@ def tuned_config(raw, u, spec, name="nclptc"):
     return raw
 
 
-def _timed_pair(f, g, x, n: int = 5):
-    """The shortest of n calls each of f(x) and g(x), interleaved (f, g, f, g, ...) after one
-    call of each (compilation): the shortest is the least disturbed by other work on the
-    machine, and interleaving gives both the same conditions."""
-    jax.block_until_ready(f(x))
-    jax.block_until_ready(g(x))
-    tf, tg = [], []
+def _timed(fs, x, n: int = 5) -> list[float]:
+    """The shortest of n calls of each f(x) of fs, interleaved (f1, f2, ..., f1, f2, ...)
+    after one call of each (compilation): the shortest is the least disturbed by other work
+    on the machine, and interleaving gives all the same conditions."""
+    for f in fs:
+        jax.block_until_ready(f(x))
+    ts = [[] for _ in fs]
     for _ in range(n):
-        for fn, ts in ((f, tf), (g, tg)):
+        for f, t_ in zip(fs, ts):
             t = time.perf_counter()
-            jax.block_until_ready(fn(x))
-            ts.append(time.perf_counter() - t)
-    return float(min(tf)), float(min(tg))
+            jax.block_until_ready(f(x))
+            t_.append(time.perf_counter() - t)
+    return [float(min(t_)) for t_ in ts]
 
 
 class Evaluators(NamedTuple):
@@ -198,8 +198,10 @@ def _split(x, shapes):
     return out
 
 
-def evaluators(s: Setup, u0) -> Evaluators:
-    """The programs of the setup's tuning problem in the variables of u0 (a pytree)."""
+def evaluators(s: Setup, u0, mode: str | None = None) -> Evaluators:
+    """The programs of the setup's tuning problem in the variables of u0 (a pytree); their
+    gradients in `mode` ('forward' | 'reverse'; None: tuning.grad_mode, 'auto' by the cost
+    model of tuner.plan_gradient)."""
     tc = s.cfg["tuning"]
     scn, name, spec = s.built.scenario, s.name, s.spec
     gscns = [tuner.surrogate(scn, tc["grad_surrogate"], float(w)) for w in surrogate_widths(tc)]
@@ -207,7 +209,8 @@ def evaluators(s: Setup, u0) -> Evaluators:
     shapes = tuple(tuple(np.shape(x)) for x in leaves)
     p = int(sum(np.prod(sh) for sh in shapes))
     one = jax.tree_util.tree_map(lambda x: x[0], s.train.params)
-    plan = tuner.plan_gradient(gscns[0], one, tc["batch"], p, tc["grad_mode"], tc["checkpoint"], tc["grad_memory_mb"])
+    plan = tuner.plan_gradient(gscns[0], one, tc["batch"], p, mode or tc["grad_mode"], tc["checkpoint"],
+                               tc["grad_memory_mb"])
     Ps = [_programs(scn, g, spec, name, plan.levels, plan.mode, treedef, shapes) for g in gscns]
     P = Ps[0]
     tr, ho, dt = s.train, s.held, s.built.dtype
@@ -237,20 +240,31 @@ def surrogate_widths(tc) -> list[float]:
     return [float(w) for w in np.atleast_1d(np.asarray(tc["surrogate_width"], np.float64))]
 
 
-def calibrate(ev: Evaluators, flat0, tc) -> dict:
-    """The training cost of u0 and the cost of one gradient in forward rollouts of the same
-    batch (its median time over a forward rollout's, both compiled first), or
-    tuning.grad_cost where it is > 0; no gradient is compiled when no method uses one."""
+def calibrate(ev: Evaluators, flat0, tc, alt: Evaluators | None = None) -> dict:
+    """The training cost of u0, the gradient's mode and the cost of one gradient in forward
+    rollouts of the same batch (the shortest of interleaved timings of both, compiled first),
+    or tuning.grad_cost where it is > 0; no gradient is compiled when no method uses one.
+
+    alt: the evaluators of the other gradient mode (grad_mode = 'auto' where the cost
+    model's estimates are close, GradientPlan.close_call): both gradients are timed and the
+    cheaper mode is the run's (`mode`; `measured_modes` gives both)."""
     t0 = time.perf_counter()
     c0 = float(ev.train1(flat0))
     if "gradient" not in tc["methods"]:
-        return {"c0": c0, "grad_fre": None, "source": "no gradient method", "calibration_s": time.perf_counter() - t0}
-    t_fwd, t_grad = _timed_pair(ev.train1, ev.grad1, flat0)
-    measured = t_grad / t_fwd
-    return {"c0": c0, "forward_s": t_fwd, "gradient_s": t_grad, "measured_fre": measured,
-            "grad_fre": float(tc["grad_cost"]) if tc["grad_cost"] > 0 else measured,
-            "source": "tuning.grad_cost" if tc["grad_cost"] > 0 else "measured",
-            "calibration_s": time.perf_counter() - t0}
+        return {"c0": c0, "grad_fre": None, "mode": ev.plan.mode, "source": "no gradient method",
+                "calibration_s": time.perf_counter() - t0}
+    evs = [ev] + ([alt] if alt is not None else [])
+    t = _timed([ev.train1] + [e.grad1 for e in evs], flat0)
+    fres = {e.plan.mode: tg / t[0] for e, tg in zip(evs, t[1:])}
+    mode = min(fres, key=fres.get)
+    out = {"c0": c0, "mode": mode, "forward_s": t[0], "gradient_s": t[1 + [e.plan.mode for e in evs].index(mode)],
+           "measured_fre": fres[mode],
+           "grad_fre": float(tc["grad_cost"]) if tc["grad_cost"] > 0 else fres[mode],
+           "source": "tuning.grad_cost" if tc["grad_cost"] > 0 else "measured"}
+    if alt is not None:
+        out["measured_modes"] = fres
+    out["calibration_s"] = time.perf_counter() - t0
+    return out
 
 
 def methods_from(tc, budget) -> list:
@@ -348,14 +362,20 @@ def run_tuning(cfg, *, checkpoint: Checkpoint | None = None, resume: bool = Fals
         raise config.ConfigError("tuning.budget", f"{budget:g} is below one training batch ({tc['batch']} rollouts)")
     u0 = {k: jnp.asarray(v, b.dtype) for k, v in tuner.init_u(b.params.gains, spec, name).items()}
     flat0, unravel = jax.flatten_util.ravel_pytree(u0)
-    ev = evaluators(s, u0)
     saved = checkpoint.load() if (resume and checkpoint is not None) else None
     if saved is not None and saved.get("version") != STATE_VERSION:
         saved = None
     state = saved or {"version": STATE_VERSION, "methods": {}}
+    # a resumed run keeps the gradient mode its calibration chose
+    ev = evaluators(s, u0, state.get("calibration", {}).get("mode"))
     if "calibration" not in state or (tc["grad_cost"] > 0 and state["calibration"]["grad_fre"] != tc["grad_cost"]) \
             or ("gradient" in tc["methods"] and state["calibration"]["grad_fre"] is None):
-        state["calibration"] = calibrate(ev, flat0, tc)
+        alt = None
+        if "mode" not in state.get("calibration", {}) and "gradient" in tc["methods"] and ev.plan.close_call():
+            alt = evaluators(s, u0, "forward" if ev.plan.mode == "reverse" else "reverse")
+        state["calibration"] = calibrate(ev, flat0, tc, alt)
+        if alt is not None and state["calibration"]["mode"] == alt.plan.mode:
+            ev = alt
     cal = state["calibration"]
     prob = search.Problem(np.asarray(flat0), unravel, tc["batch"], ev.train, ev.grad, cal["grad_fre"] or 0.0,
                           cal["c0"], tc["seed"], b.dtype, stages=len(surrogate_widths(tc)))
@@ -412,7 +432,7 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
         "controller": name, "config": s.cfg.get("_path"), "device": str(jax.devices()[0].device_kind),
         "variables": int(flat0.size), "tunable": names, "budget_fre": budget,
         "gradient": {"mode": ev.plan.mode, "checkpoint_levels": ev.plan.levels, "residual_mb": ev.plan.residual_mb,
-                     "why": ev.plan.why, "surrogate": tc["grad_surrogate"], "surrogate_width": tuner.as_number(tc["surrogate_width"]),
+                     "why": _why(ev, state["calibration"]), "surrogate": tc["grad_surrogate"], "surrogate_width": tuner.as_number(tc["surrogate_width"]),
                      **state["calibration"]},
         "cost_weights": {k: getattr(spec, k) for k in ("w_ise", "w_effort", "w_tv", "w_barrier", "w_param", "w_violation")},
         "initial": {"train_cost": state["calibration"]["c0"], "heldout": h0,
@@ -428,6 +448,17 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
         "total_wall_s": total_s,
         "tuned_config": tuned_config(s.cfg["_raw"], u_sel, spec, name),
     }
+
+
+def _why(ev: Evaluators, cal: dict) -> str:
+    """Why the run's gradients are in their mode: the plan's reason, or both modes' measured
+    cost where the calibration measured both."""
+    m = cal.get("measured_modes")
+    if not m:
+        return ev.plan.why
+    return (f"auto: the cost model's estimates were within {tuner.MEASURE_BOTH_WITHIN:g}x of each other, so both "
+            "modes were measured: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(m.items()))
+            + f" forward rollouts per gradient (checkpoint depth {ev.plan.levels})")
 
 
 def first_reaching(curve, target) -> float | None:

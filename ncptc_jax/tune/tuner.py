@@ -220,6 +220,10 @@ def value_and_grad(cost, mode: str):
 # benchmarks/gradient_cost.py; they only choose between the modes (grad_mode = 'auto').
 FORWARD_PER_VARIABLE = 0.4
 REVERSE_BASE = 3.5
+# grad_mode = 'auto' measures both modes in the run where the model's estimates are closer
+# than this factor: the coefficients are machine-dependent (on an H100 forward mode was the
+# cheaper at 6 variables, on the 2-core CPU reverse mode)
+MEASURE_BOTH_WITHIN = 2.0
 REMAT_PER_LEVEL = 1.0
 MAX_LEVELS = 4
 
@@ -233,6 +237,15 @@ class GradientPlan(NamedTuple):
     levels: int
     residual_mb: float | None
     why: str
+    model_fre: tuple = ()   # ((mode, FRE of one gradient by the cost model), ...) for 'auto'
+
+    def close_call(self) -> bool:
+        """Whether the cost model's two estimates are within MEASURE_BOTH_WITHIN of each
+        other, so that the run measures both modes instead (loop.calibrate)."""
+        if len(self.model_fre) != 2:
+            return False
+        a, b = sorted(f for _, f in self.model_fre)
+        return b < MEASURE_BOTH_WITHIN * a
 
 
 def step_residual_bytes(scn: rollout.Scenario, params) -> int:
@@ -275,15 +288,17 @@ def plan_gradient(scn: rollout.Scenario, params, batch: int, p: int, mode: str =
         L = int(levels)
     rev = REVERSE_BASE + REMAT_PER_LEVEL * (L - 1)
     fwd = 1.0 + FORWARD_PER_VARIABLE * p
+    model = ()
     if mode == "auto":
         mode = "reverse" if rev < fwd else "forward"
+        model = (("forward", fwd), ("reverse", rev))
         why = (f"auto: p = {p} variables, forward ~{fwd:.1f} vs reverse ~{rev:.1f} rollouts per gradient "
                f"(checkpoint depth {L}, residuals ~{mb(L):.0f} MiB)")
     else:
         why = f"grad_mode = {mode!r}"
     if mode == "forward":
-        return GradientPlan("forward", 1, None, why)
-    return GradientPlan("reverse", L, mb(L), why)
+        return GradientPlan("forward", 1, None, why, model)
+    return GradientPlan("reverse", L, mb(L), why, model)
 
 
 def make_batch(params, n: int, key, e0_spread: float, payload_spread: float, q_d0, theta) -> Batch:
