@@ -559,8 +559,11 @@ def page_robustness(pg: Page) -> dict:
 
 
 # the tuning studies (docs/tuning.md): (result file stem, title, the config that ran it)
-TUNES = (("tuning/case1_scalar_stages_tune_cpu2_20261218", "Case 1, the shipped table: 6 variables",
+TUNES = (("tuning/case1_scalar_stages_auto_tune_cpu2_20261218", "Case 1, the shipped table: 6 variables",
           "configs/case1_regulation.toml"),
+         ("tuning/case1_scalar_stages_tune_cpu2_20261218",
+          "Case 1, 6 variables, the same table in forward mode (before `auto` measured both modes)",
+          "configs/case1_regulation.toml with tuning.grad_mode = \"forward\""),
          ("tuning/case1_scalar_tune_cpu2_20261217",
           "Case 1, 6 variables, before the table's lr = 0.2 and surrogate_width = [0.5, 0.1]",
           "configs/case1_regulation.toml with tuning.lr = 0.1, tuning.surrogate_width = 0.5"),
@@ -654,7 +657,7 @@ def page_tuning(pg: Page) -> dict:
         if "gradient" in ms and cma_final is not None:
             g_curve, c_curve = js["curves"]["gradient"], js["curves"]["cma_es"]
             marks = [f for f in (cma_budget / 8, cma_budget / 4, cma_budget / 3, cma_budget / 2, cma_budget)]
-            pg.add("Best held-out cost so far at fractions of the budget:",
+            pg.add("Held-out cost of the best candidate so far (by training cost) at fractions of the budget:",
                    table(["FRE spent"] + [integer(f) for f in marks],
                          [["gradient"] + [num(cost_at(g_curve, f)) for f in marks],
                           ["CMA-ES"] + [num(cost_at(c_curve, f)) for f in marks]]))
@@ -919,7 +922,7 @@ def headline(heads: dict) -> str:
     rows.append(["one step off the shipped cases (16 variants)", f"{ok} / {len(sweep)} runs finite and inside the bounds at the end",
                  link("robustness")])
     tun = heads.get("tuning", {})
-    probs = [(stem, lbl) for stem, lbl in (("tuning/case1_scalar_stages_tune_cpu2_20261218", "Case 1, 6 variables"),
+    probs = [(stem, lbl) for stem, lbl in (("tuning/case1_scalar_stages_auto_tune_cpu2_20261218", "Case 1, 6 variables"),
                                            ("tuning/case1_high_stages_tune_cpu2_20261218", "Case 1, 16 variables"),
                                            ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, 71 variables"))
              if stem in tun and "gradient" in tun[stem]["methods"] and "cma_es" in tun[stem]["methods"]]
