@@ -4,7 +4,8 @@ At each point it takes the training cost of the controller as configured (NCLPTC
 switch), its central differences at steps h in the tuning map's log coordinates (the
 trend over +-h, which averages the fine-scale sawtooth of the sat cost), and two pathwise
 gradients: the smooth surrogate's (softsat of half-width tuning.surrogate_width, what the
-tuner follows) and the exact one of the sat controller. It reports, per h, the cosine of
+tuner follows; the first width where it is a list, recorded as `surrogate_width`) and the
+exact one of the sat controller. It reports, per h, the cosine of
 each gradient with the difference trend and the ratio of their norms, and how consistent
 the trends of two h are with each other.
 
@@ -64,7 +65,7 @@ def measure(cfg_path, base, point, hs):
     if gam is not None:
         g0 = np.asarray(raw_gamma, np.float64)
         ov["learning.Gamma"] = (g0 * np.asarray(gam)).tolist() if np.ndim(gam) else float(g0 * gam)
-    out = {"point": point}
+    out = {"point": point, "surrogate_width": loop.surrogate_widths(config.load(cfg_path, base)["tuning"])[0]}
     grads = {}
     for sur in ("softsat", "none"):
         cfg = config.load(cfg_path, dict(ov, **{"tuning.grad_surrogate": sur, "tuning.blackbox_chunk": 8}))

@@ -563,7 +563,7 @@ TUNES = (("tuning/case1_scalar_stages_auto_tune_cpu2_20261218", "Case 1, the shi
           "configs/case1_regulation.toml"),
          ("tuning/case1_scalar_stages_tune_cpu2_20261218",
           "Case 1, 6 variables, the same table in forward mode (before `auto` measured both modes)",
-          "configs/case1_regulation.toml with tuning.grad_mode = \"forward\""),
+          "configs/case1_regulation.toml at commit 26281f5 (auto by the cost model alone: forward mode)"),
          ("tuning/case1_scalar_tune_cpu2_20261217",
           "Case 1, 6 variables, before the table's lr = 0.2 and surrogate_width = [0.5, 0.1]",
           "configs/case1_regulation.toml with tuning.lr = 0.1, tuning.surrogate_width = 0.5"),

@@ -171,9 +171,13 @@ def test_auto_mode_measures_both_where_the_model_is_close_and_a_resumed_run_keep
     assert cal["grad_fre"] == pytest.approx(m[cal["mode"]])
     ck.stop_after = None
     res = loop.run_tuning(cfg, checkpoint=ck, resume=True)
+    # the resumed run's gradient programs (res["gradient"]["mode"] is the evaluators' plan)
     assert res["gradient"]["mode"] == cal["mode"] and res["gradient"]["measured_modes"] == m
     assert "both modes were measured" in res["gradient"]["why"]
     assert ck.state["calibration"] == cal
+    # a fixed grad_cost: the cost model decides, nothing is timed against the other mode
+    fixed = loop.run_tuning(tiny_cfg(grad_mode="auto", grad_cost=3.0, methods=["gradient"], budget=8.0))
+    assert "measured_modes" not in fixed["gradient"] and fixed["gradient"]["mode"] == "forward"
 
 
 # ----------------------------------------------------------------------------- tuning maps
@@ -383,7 +387,7 @@ def test_a_surrogate_continuation_gives_each_stage_its_share_of_a_descent_and_re
     m = search.GradientSearch(400.0, 0.2, 10.0, screen=0, lr_floor=0.01)
     st, n = _run(m, prob)
     T = len(st["schedule"])
-    assert [r["stage"] for r in st["trace"]] == [0] * ((T + 1) // 2) + [1] * (T // 2) and calls == [r["stage"] for r in st["trace"]]
+    assert [r["stage"] for r in st["trace"]] == [0] * (T // 2) + [1] * ((T + 1) // 2) and calls == [r["stage"] for r in st["trace"]]
     assert st["best_train"] < 1e-3  # the last stage's gradient leads to f's minimum
     half, _ = _run(m, prob, stop_at=n // 2)
     while not m.done(half):
@@ -392,6 +396,21 @@ def test_a_surrogate_continuation_gives_each_stage_its_share_of_a_descent_and_re
     # one stage: grad is called with X alone, as before
     one = search.Problem(np.zeros(p), lambda x: x, 1, f, lambda X: g(X, 1), 2.0, prob.c0, 3, jnp.float64)
     assert _run(m, one)[0]["best_train"] < 1e-3
+    # the last stage holds the remainder, so even the shortest descent ends in it
+    assert [search.GradientSearch.stage(prob, i, 1) for i in range(1)] == [1]
+    three = search.Problem(np.zeros(p), lambda x: x, 1, f, g, 2.0, prob.c0, 3, jnp.float64, stages=3)
+    assert [search.GradientSearch.stage(three, i, 7) for i in range(7)] == [0, 0, 1, 1, 2, 2, 2]
+    # with patience, only the last stage's iterates can stall a descent: here the first
+    # stage's gradient leads away from f's minimum (to (-5, -5)), so every one of its iterates
+    # fails to improve and would end the descent at once (two screened points to restart from)
+    away = lambda X, stage: (f(X), 2.0 * (np.asarray(X) - (np.array([-5.0, -5.0]) if stage == 0 else b)))
+    prob2 = search.Problem(np.zeros(p), lambda x: x, 1, f, away, 2.0, prob.c0, 3, jnp.float64, stages=2)
+    mp = search.GradientSearch(400.0, 0.2, 10.0, screen=2, radius=0.1, lr_floor=0.01, patience=1)
+    stp, _ = _run(mp, prob2)
+    first = [r for r in stp["trace"] if r["descent"] == 1]
+    assert first[0]["stage"] == 0 and first[0]["train_after"][0] > min(stp["screen_c"])  # no improvement
+    assert {r["stage"] for r in first} == {0, 1}  # the first descent went on into the last stage
+    assert all(r["stage"] == 1 for r in stp["trace"] if r.get("restart"))
 
 
 @pytest.mark.slow
@@ -508,7 +527,8 @@ def test_bad_tuning_fields_are_config_errors_before_compilation():
                        ({"iters": 3}, "tuning.iters"), ({"patience": -1}, "tuning.patience"),
                        ({"surrogate_width": [0.5, 1.5]}, "tuning.surrogate_width[1]"),
                        ({"surrogate_width": [0.5] * 9}, "tuning.surrogate_width"),
-                       ({"surrogate_width": []}, "tuning.surrogate_width")):
+                       ({"surrogate_width": []}, "tuning.surrogate_width"),
+                       ({"surrogate_width": [0.5, 0.1], "grad_surrogate": "tanh"}, "tuning.surrogate_width")):
         with pytest.raises(ConfigError, match=re.escape(field)):
             tiny_cfg(**tun)
 

@@ -625,6 +625,9 @@ def _check_tuning(tc: dict) -> None:
     if w.size > MAX_SURROGATE_STAGES:
         raise ConfigError("tuning.surrogate_width", f"{w.size} widths: at most {MAX_SURROGATE_STAGES} stages "
                           "(one compiled gradient program each)")
+    if w.size > 1 and tc["grad_surrogate"] != "softsat":
+        raise ConfigError("tuning.surrogate_width", f"a list of widths is a continuation of softsat surrogates; "
+                          f"tuning.grad_surrogate = {tc['grad_surrogate']!r} has no width (give one number)")
     ck = tc["checkpoint"]
     if not (ck == "auto" or (isinstance(ck, int) and not isinstance(ck, bool) and 1 <= ck <= 4)):
         raise ConfigError("tuning.checkpoint", f"{ck!r}: must be 'auto' or an integer depth in [1, 4]")

@@ -462,7 +462,7 @@ def _per_joint(rows, key):
 
 
 def _write(doc: _Doc, c: dict, sigma=None, refresh="step"):
-    rows, spec, task = c["rows"], c["spec"], c["task"]
+    rows, spec = c["rows"], c["spec"]
     n = len(rows)
     kinds = {r["kind"] for r in rows}
     doc.table("run")

@@ -366,16 +366,22 @@ def run_tuning(cfg, *, checkpoint: Checkpoint | None = None, resume: bool = Fals
     if saved is not None and saved.get("version") != STATE_VERSION:
         saved = None
     state = saved or {"version": STATE_VERSION, "methods": {}}
-    # a resumed run keeps the gradient mode its calibration chose
-    ev = evaluators(s, u0, state.get("calibration", {}).get("mode"))
+    # with grad_mode = 'auto' a resumed run keeps the gradient mode its calibration chose
+    stored = state.get("calibration", {}).get("mode")
+    mode = stored if tc["grad_mode"] == "auto" else tc["grad_mode"]
+    ev = evaluators(s, u0, mode)
     if "calibration" not in state or (tc["grad_cost"] > 0 and state["calibration"]["grad_fre"] != tc["grad_cost"]) \
-            or ("gradient" in tc["methods"] and state["calibration"]["grad_fre"] is None):
+            or ("gradient" in tc["methods"] and state["calibration"]["grad_fre"] is None) \
+            or (stored is not None and stored != ev.plan.mode):
         alt = None
-        if "mode" not in state.get("calibration", {}) and "gradient" in tc["methods"] and ev.plan.close_call():
+        # both modes are measured only before any work (a run never changes its mode midway) and
+        # not with a fixed tuning.grad_cost (whose point is a path that does not depend on timings)
+        if not state["methods"] and tc["grad_cost"] <= 0 and "gradient" in tc["methods"] and ev.plan.close_call():
             alt = evaluators(s, u0, "forward" if ev.plan.mode == "reverse" else "reverse")
         state["calibration"] = calibrate(ev, flat0, tc, alt)
         if alt is not None and state["calibration"]["mode"] == alt.plan.mode:
             ev = alt
+        state["calibration"]["why"] = _why(ev, state["calibration"])
     cal = state["calibration"]
     prob = search.Problem(np.asarray(flat0), unravel, tc["batch"], ev.train, ev.grad, cal["grad_fre"] or 0.0,
                           cal["c0"], tc["seed"], b.dtype, stages=len(surrogate_widths(tc)))
@@ -431,9 +437,9 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
     return {
         "controller": name, "config": s.cfg.get("_path"), "device": str(jax.devices()[0].device_kind),
         "variables": int(flat0.size), "tunable": names, "budget_fre": budget,
-        "gradient": {"mode": ev.plan.mode, "checkpoint_levels": ev.plan.levels, "residual_mb": ev.plan.residual_mb,
-                     "why": _why(ev, state["calibration"]), "surrogate": tc["grad_surrogate"], "surrogate_width": tuner.as_number(tc["surrogate_width"]),
-                     **state["calibration"]},
+        "gradient": {**state["calibration"], "why": state["calibration"].get("why", ev.plan.why),
+                     "mode": ev.plan.mode, "checkpoint_levels": ev.plan.levels, "residual_mb": ev.plan.residual_mb,
+                     "surrogate": tc["grad_surrogate"], "surrogate_width": tuner.as_number(tc["surrogate_width"])},
         "cost_weights": {k: getattr(spec, k) for k in ("w_ise", "w_effort", "w_tv", "w_barrier", "w_param", "w_violation")},
         "initial": {"train_cost": state["calibration"]["c0"], "heldout": h0,
                     "gains": tuner.gains_dict(unravel(flat0), spec, name)},

@@ -21,10 +21,11 @@ Methods:
     iterations (successive halving) down to one, with a cosine schedule over the
     iterations the budget pays for. Gradients are those of the surrogate controller
     (tuner.surrogate; with Problem.stages > 1 a continuation of surrogates, each taking an
-    equal share of a descent's iterations in order); the training cost of each iterate is
-    the configured controller's.
+    equal share of a descent's iterations in order, `GradientSearch.stage`); the training
+    cost of each iterate is the configured controller's.
     With `patience` P > 0, a descent down to one start that has not lowered its own best
-    training cost by a relative 1e-3 over P evaluated iterates has stalled: it ends, and a
+    training cost by a relative 1e-3 over P evaluated iterates of its last surrogate stage
+    has stalled: it ends, and a
     new descent (a fresh schedule over the remaining budget) starts from the best start
     (u0 or a screened point) of finite training cost that no descent has started from
     (multi-start local search; none left: it goes on). A non-finite iterate counts as a
@@ -312,6 +313,13 @@ class GradientSearch:
                   descents=st.get("descents", 0) + 1, desc_best=_fin(np.min(c[order])), stall=0)
         return st
 
+    @staticmethod
+    def stage(prob: Problem, it: int, T: int) -> int:
+        """The surrogate stage of iteration it of a T-iteration descent: equal shares in
+        order, the later stages taking the remainder, so that the last iteration is always
+        in the last stage."""
+        return prob.stages - 1 - (T - 1 - it) * prob.stages // T
+
     def _stalled(self, st: dict, cs) -> bool:
         """Whether the descent (down to one start) has gone `patience` evaluated iterates
         without lowering its best training cost by a relative 1e-3 (updates the count)."""
@@ -340,7 +348,7 @@ class GradientSearch:
             M = U.shape[0]
         opt = self._optimizer(len(sched))
         os_ = self._opt_state(prob, opt, M, st["opt"])
-        stage = min(prob.stages - 1, it * prob.stages // len(sched))
+        stage = self.stage(prob, it, len(sched))
         V, G = prob.gradient(U, stage)
         upd, os_ = opt.vupdate(jnp.asarray(G, prob.dtype), os_, jnp.asarray(U, prob.dtype))
         U = U + np.asarray(upd, np.float64)
@@ -358,7 +366,7 @@ class GradientSearch:
         st.update(U=U.tolist(), opt=[np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(os_)], it=it + 1)
         if st["it"] >= len(sched):
             st["phase"] = "done"
-        elif evaluate and self._stalled(st, st["last_c"]):
+        elif evaluate and stage == prob.stages - 1 and self._stalled(st, st["last_c"]):
             if self._free_starts(prob, st):
                 row["restart"] = True
                 st["phase"] = "plan"  # a new descent from the best unused start

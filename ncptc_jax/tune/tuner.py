@@ -221,8 +221,7 @@ def value_and_grad(cost, mode: str):
 FORWARD_PER_VARIABLE = 0.4
 REVERSE_BASE = 3.5
 # grad_mode = 'auto' measures both modes in the run where the model's estimates are closer
-# than this factor: the coefficients are machine-dependent (on an H100 forward mode was the
-# cheaper at 6 variables, on the 2-core CPU reverse mode)
+# than this factor, since the coefficients are machine-dependent (docs/tuning.md, Gradients)
 MEASURE_BOTH_WITHIN = 2.0
 REMAT_PER_LEVEL = 1.0
 MAX_LEVELS = 4
