@@ -25,11 +25,10 @@ Methods:
     cost of each iterate is the configured controller's.
     With `patience` P > 0, a descent down to one start that has not lowered its own best
     training cost by a relative 1e-3 over P evaluated iterates of its last surrogate stage
-    has stalled: it ends, and a
-    new descent (a fresh schedule over the remaining budget) starts from the best start
-    (u0 or a screened point) of finite training cost that no descent has started from
-    (multi-start local search; none left: it goes on). A non-finite iterate counts as a
-    stalled one.
+    has stalled: it ends, and a new descent (a fresh schedule over the remaining budget)
+    starts from the best start (u0 or a screened point) of finite training cost that no
+    descent has started from (multi-start local search; none left: it goes on). A
+    non-finite iterate counts as a stalled one.
   * RandomSearch ('random'): u0 + sigma N(0, I).
   * CMAES ('cma_es'): evosax's CMA-ES from u0 with step size sigma and its default
     population 4 + floor(3 ln p).
