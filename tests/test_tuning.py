@@ -157,6 +157,7 @@ def test_plan_picks_the_mode_by_variables_and_the_depth_by_memory():
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_auto_mode_measures_both_where_the_model_is_close_and_a_resumed_run_keeps_the_choice():
     """grad_mode = 'auto' at 6 variables (a close call of the cost model): the calibration
     times both gradients, the run takes the cheaper, tuning.json says so; a run resumed
@@ -414,6 +415,7 @@ def test_a_surrogate_continuation_gives_each_stage_its_share_of_a_descent_and_re
 
 
 @pytest.mark.slow
+@pytest.mark.extended
 def test_surrogate_stages_are_the_single_width_surrogates():
     """With surrogate_width = [0.5, 0.1] the gradient at stage 1 is the one a run of width
     0.1 alone follows, stage 0 the one of width 0.5; the two differ (a boundary layer wide
