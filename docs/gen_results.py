@@ -604,6 +604,16 @@ def cost_at(curve, fre):
     return out
 
 
+def _tuning_seed(path: Path) -> int:
+    """tuning.seed of a config file, following its `base` chain (the library's config
+    loader resolves it the same way)."""
+    raw = tomllib.loads(path.read_text())
+    seed = raw.get("tuning", {}).get("seed")
+    if seed is None and "base" in raw:
+        return _tuning_seed((path.parent / raw["base"]).resolve())
+    return int(seed)
+
+
 def page_tuning(pg: Page) -> dict:
     front(pg, "`ncptc tune`: the gradient tuner, random search and CMA-ES, each with the same budget in "
               "forward-rollout equivalents (FRE: a training rollout is 1, a gradient of the batch B × its "
@@ -743,6 +753,47 @@ def page_tuning(pg: Page) -> dict:
                "extended past them: the training cost of the sat controller and of each surrogate.",
                table(["t"] + keys, [[num(t, 2)] + [num(ln[k][i], 5) for k in keys] for i, t in enumerate(ln["t"])]))
         heads["surrogate_width"] = js
+    for rel, title, shipped, what in SEEDS_FILES:
+        if rel not in pg.manifest:
+            continue
+        js = pg.json(rel)
+        rows, met = [], 0
+        runs = list(js["runs"])
+        if shipped + ".json" in pg.manifest:  # the config's own seed: its shipped tune (a section above)
+            sj = pg.json(shipped + ".json")
+            cma = sj["methods"]["cma_es"]
+            third = [c for c in sj["curves"]["gradient"] if c[0] <= cma["spent"] / 3]
+            seed = _tuning_seed(ROOT / sj["config"])
+            runs.insert(0, {"seed": seed, "shipped": True,
+                            "gradient": {"heldout": sj["methods"]["gradient"]["heldout"]["cost"],
+                                         "heldout_violating_rollouts": sj["methods"]["gradient"]["heldout"]["violating_rollouts"]},
+                            "cma_es": {"heldout": cma["heldout"]["cost"], "spent": cma["spent"],
+                                       "heldout_violating_rollouts": cma["heldout"]["violating_rollouts"]},
+                            "gradient_best_heldout_at_third": third[-1][2] if third else None,
+                            "gradient_reached_cma_final_at_fre": first_reaching(sj["curves"]["gradient"], cma["heldout"]["cost"])})
+        lower = 0
+        for r in runs:
+            reach, budget = r["gradient_reached_cma_final_at_fre"], r["cma_es"]["spent"]
+            ok = reach is not None and reach <= budget / 3
+            met += ok
+            lower += r["gradient"]["heldout"] <= r["cma_es"]["heldout"]
+            rows.append([f"{r['seed']}" + (" (the shipped tune)" if r.get("shipped") else ""),
+                         num(r["cma_es"]["heldout"], 4), num(r["gradient"]["heldout"], 4),
+                         pct(r["gradient"]["heldout"] / r["cma_es"]["heldout"] - 1, 2),
+                         num(r["gradient_best_heldout_at_third"], 4),
+                         integer(reach) if reach is not None else "never", "yes" if ok else "no",
+                         f"{integer(r['gradient']['heldout_violating_rollouts'])} / "
+                         f"{integer(r['cma_es']['heldout_violating_rollouts'])}"])
+        pg.add(title,
+               f"{pg.host_date(rel)}. `{js['command']}`: {what} with `tuning.seed` changed, the gradient tuner "
+               "and CMA-ES only, at the table's budget. The seed draws the training and held-out batches and both "
+               "methods' randomness, so each row is a paired comparison on its own problem instance. The "
+               f"gradient's final held-out cost is at most CMA-ES's in {lower} of {len(rows)} seeds; its curve "
+               f"reached CMA-ES's final held-out cost within a third of CMA-ES's budget in {met} of {len(rows)}.",
+               table(["seed", "CMA-ES final held-out", "gradient final held-out", "gradient against CMA-ES",
+                      "gradient's best at a third of the budget", "FRE at which the gradient reached CMA-ES's final",
+                      "within a third", "held-out violating rollouts (gradient / CMA-ES)"], rows))
+        heads.setdefault("seeds", {})[rel] = {"met": met, "lower": lower, "n": len(rows)}
     for rel, title, what in VARIANT_FILES:
         if rel not in pg.manifest:
             continue
@@ -789,6 +840,13 @@ VARIANT_FILES = (
      "`configs/tuning/case1_high.toml` (per-joint gains and a diagonal Γ, 16 variables; the shipped row narrows "
      "the surrogate from 0.5 to 0.1)"),
 )
+
+# seed studies (benchmarks/tuning_seeds.py): (result file, title, the stem of the config's own tune, what)
+SEEDS_FILES = (("tuning/case1_seeds_gradient_cma_cpu2_20261223.json", "## The six-variable comparison over seeds",
+                TUNES[0][0], "the shipped Case 1 table (6 variables)"),
+               ("tuning/case1_high_seeds_gradient_cma_cpu2_20261223.json",
+                "## The sixteen-variable comparison over seeds", TUNES[3][0],
+                "`configs/tuning/case1_high.toml` (16 variables)"))
 
 SWEEPS = (("sweep/case1_sweep_n10000_{}_cpu2_20261217", "Case 1 at its full horizon: the shipped `[sweep]` table",
            "configs/case1_regulation.toml"),)
