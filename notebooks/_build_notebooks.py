@@ -114,7 +114,8 @@ cells=[
 if SHORT:
     c = nc.load_config("case1_regulation", {"tuning.budget": 24.0, "tuning.batch": 2, "tuning.heldout": 2,
                                             "tuning.horizon": 0.1, "tuning.screen": 2,
-                                            "tuning.grad_mode": "reverse"})  # one gradient mode to compile
+                                            "tuning.grad_mode": "reverse",  # one gradient program to compile:
+                                            "tuning.surrogate_width": 0.5})  # one mode, one surrogate
 res = nc.tune_gains(c)
 h0 = res["initial"]["heldout"]["cost"]
 print(f"gradients: {res['gradient']['mode']} mode, one gradient = {res['gradient']['grad_fre']:.2f} forward rollouts")

@@ -13,7 +13,11 @@ def test_notebooks_exist():
     assert len(NOTEBOOKS) >= 6
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+SLOW = {"01_reproduce_paper", "03_gain_tuning"}  # a minute or more each on a 2-core CPU
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW else p for p in NOTEBOOKS],
+                         ids=lambda p: p.stem)
 def test_notebook_executes(path, monkeypatch):
     monkeypatch.setenv("NCPTC_SHORT", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")

@@ -86,18 +86,23 @@ def _central(cost, flat0, unravel, idx, h=1e-5):
     return (c[0::2] - c[1::2]) / (2 * h)
 
 
-@pytest.mark.parametrize("levels", [pytest.param(1, marks=pytest.mark.slow), 2, pytest.param(3, marks=[pytest.mark.slow, pytest.mark.extended])])
+@pytest.mark.parametrize("levels", [pytest.param((1, 2), marks=pytest.mark.slow, id="depth1-2"),
+                                    pytest.param((3,), marks=[pytest.mark.slow, pytest.mark.extended], id="depth3")])
 def test_checkpointed_reverse_equals_forward_mode_and_central_differences(levels):
+    """Reverse mode at each checkpoint depth of `levels` (1: the plain scan) equals forward
+    mode, and forward mode equals central differences (the depths share one forward
+    gradient and one difference batch, so each is compiled once)."""
     s = loop.setup(tiny_cfg())
     scn = tuner.surrogate(s.built.scenario, "softsat")
     u0 = _u0(s)
     flat0, unravel = jax.flatten_util.ravel_pytree(u0)
     grads = {}
-    for mode, levels in (("forward", 1), ("reverse", levels)):
-        cost = tuner.make_cost(scn, s.train, s.spec, checkpoint=levels)
+    for mode, lv in (("forward", 1),) + tuple(("reverse", lv) for lv in levels):
+        cost = tuner.make_cost(scn, s.train, s.spec, checkpoint=lv)
         v, _, g = jax.jit(tuner.value_and_grad(cost, mode))(u0)
-        grads[(mode, levels)] = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
-        assert np.all(np.isfinite(grads[(mode, levels)]))
+        grads[(mode, lv)] = np.asarray(jax.flatten_util.ravel_pytree(g)[0])
+        assert np.all(np.isfinite(grads[(mode, lv)]))
+    assert len(grads) == 1 + len(levels)
     ref = grads[("forward", 1)]
     for key, g in grads.items():
         np.testing.assert_allclose(g, ref, rtol=1e-9, atol=1e-14 * np.abs(ref).max(), err_msg=str(key))
@@ -117,12 +122,12 @@ def test_high_dimensional_map_gradients_agree():
     flat0, unravel = jax.flatten_util.ravel_pytree(u0)
     assert flat0.size == 4 * 2 + 7 + 1
     scn = tuner.surrogate(s.built.scenario, "softsat")
-    gf = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec), "forward"))(u0)[2]
+    v, _, gf = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec), "forward"))(u0)
     gr = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec, checkpoint=2), "reverse"))(u0)[2]
     gf, gr = (np.asarray(jax.flatten_util.ravel_pytree(g)[0]) for g in (gf, gr))
     np.testing.assert_allclose(gr, gf, rtol=1e-9, atol=1e-14 * np.abs(gf).max())
     cost = tuner.make_cost(scn, s.train, s.spec)
-    v = float(cost(u0)[0])
+    v = float(v)  # the cost at u0, from the forward pass above (no separate compile)
     idx = [i for i in range(flat0.size) if unravel(jnp.eye(flat0.size)[i])["Gamma"].any()]
     assert len(idx) == 7
     np.testing.assert_allclose(gf[idx], _central(cost, flat0, unravel, idx), rtol=2e-3, atol=1e-9 + 1e-6 * v)
@@ -574,6 +579,7 @@ def test_baseline_gradients_against_central_differences(name):
         np.testing.assert_allclose(float(g[k]), fd, rtol=2e-3, atol=1e-9 + 1e-6 * abs(float(v)))
 
 
+@pytest.mark.slow
 def test_baseline_tune_writes_a_runnable_config():
     cfg = _baseline_cfg("composite_learning", methods=["gradient", "random"])
     res = loop.run_tuning(cfg)
@@ -661,6 +667,7 @@ def test_tuned_config_of_a_config_with_scalar_per_joint_fields(tmp_path):
     load(p)
 
 
+@pytest.mark.slow
 def test_sharded_batches_give_the_unsharded_result():
     """tuning.shard: the training and held-out batches split over every local device (4
     forced host devices, tests/conftest.py) give the same tune as on one, to float rounding."""
