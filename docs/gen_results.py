@@ -758,29 +758,23 @@ def page_tuning(pg: Page) -> dict:
             continue
         js = pg.json(rel)
         rows, met = [], 0
-        runs = list(js["runs"])
+        runs = [dict(r, gcurve=r["gradient"]["curve"]) for r in js["runs"]]
         if shipped + ".json" in pg.manifest:  # the config's own seed: its shipped tune (a section above)
             sj = pg.json(shipped + ".json")
-            cma = sj["methods"]["cma_es"]
-            third = [c for c in sj["curves"]["gradient"] if c[0] <= cma["spent"] / 3]
-            seed = _tuning_seed(ROOT / sj["config"])
-            runs.insert(0, {"seed": seed, "shipped": True,
-                            "gradient": {"heldout": sj["methods"]["gradient"]["heldout"]["cost"],
-                                         "heldout_violating_rollouts": sj["methods"]["gradient"]["heldout"]["violating_rollouts"]},
-                            "cma_es": {"heldout": cma["heldout"]["cost"], "spent": cma["spent"],
-                                       "heldout_violating_rollouts": cma["heldout"]["violating_rollouts"]},
-                            "gradient_best_heldout_at_third": third[-1][2] if third else None,
-                            "gradient_reached_cma_final_at_fre": first_reaching(sj["curves"]["gradient"], cma["heldout"]["cost"])})
+            runs.insert(0, {"seed": _tuning_seed(ROOT / sj["config"]), "shipped": True, "gcurve": sj["curves"]["gradient"],
+                            **{m: {"heldout": sj["methods"][m]["heldout"]["cost"], "spent": sj["methods"][m]["spent"],
+                                   "heldout_violating_rollouts": sj["methods"][m]["heldout"]["violating_rollouts"]}
+                               for m in ("gradient", "cma_es")}})
         lower = 0
-        for r in runs:
-            reach, budget = r["gradient_reached_cma_final_at_fre"], r["cma_es"]["spent"]
+        for r in runs:  # every run's figures from its curve, the shipped tune's as the study's
+            target, budget = r["cma_es"]["heldout"], r["cma_es"]["spent"]
+            reach = first_reaching(r["gcurve"], target)
             ok = reach is not None and reach <= budget / 3
             met += ok
-            lower += r["gradient"]["heldout"] <= r["cma_es"]["heldout"]
+            lower += r["gradient"]["heldout"] <= target
             rows.append([f"{r['seed']}" + (" (the shipped tune)" if r.get("shipped") else ""),
-                         num(r["cma_es"]["heldout"], 4), num(r["gradient"]["heldout"], 4),
-                         pct(r["gradient"]["heldout"] / r["cma_es"]["heldout"] - 1, 2),
-                         num(r["gradient_best_heldout_at_third"], 4),
+                         num(target, 4), num(r["gradient"]["heldout"], 4),
+                         pct(r["gradient"]["heldout"] / target - 1, 2), num(cost_at(r["gcurve"], budget / 3), 4),
                          integer(reach) if reach is not None else "never", "yes" if ok else "no",
                          f"{integer(r['gradient']['heldout_violating_rollouts'])} / "
                          f"{integer(r['cma_es']['heldout_violating_rollouts'])}"])
