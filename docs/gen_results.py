@@ -575,8 +575,13 @@ TUNES = (("tuning/case1_scalar_stages_auto_tune_cpu2_20261218", "Case 1, the shi
          ("tuning/case1_high_tune_cpu2_20261217",
           "Case 1, 16 variables, the gradient tuner's step at the shipped 0.1 (before the config's lr = 0.2)",
           "configs/tuning/case1_high.toml with tuning.lr = 0.1"),
-         ("tuning/case1_identification_tune_cpu2_20261217", "Case 1 with the identification term: 6 variables, 3 s",
+         ("tuning/case1_identification_window_tune_cpu2_20261223",
+          "Case 1 with the identification terms at the end and from T_f on: 6 variables, 3 s",
           "configs/tuning/case1_identification.toml"),
+         ("tuning/case1_identification_tune_cpu2_20261217",
+          "Case 1 with the identification term at the end only: 6 variables, 3 s (before w_param_window)",
+          "configs/tuning/case1_identification.toml with tuning.w_param_window = 0 (and the base table's "
+          "lr and surrogate_width of commit 5e6e8ba)"),
          ("tuning/vp6242_high_tune_cpu2_20261217", "VP-6242, per-joint gains and a diagonal Gamma: 71 variables",
           "configs/tuning/vp6242_high.toml"))
 METHOD_NAMES = {"gradient": "gradient", "random": "random search", "cma_es": "CMA-ES"}
@@ -689,25 +694,34 @@ def page_tuning(pg: Page) -> dict:
         heads[stem] = {"h0": h0, "methods": {m: r["heldout"]["cost"] for m, r in ms.items()},
                        "reach": {m: first_reaching(js["curves"][m], cma_final) for m in ms if m != "cma_es"},
                        "cma_budget": cma_budget, "variables": js["variables"]}
-    rel = "tuning/case1_identification_tradeoff_cpu2_20261217.json"
-    if rel in pg.manifest:
+    # the window-term tune first (docs/tuning.md quotes it), then the one before the term
+    for rel, what in (("tuning/case1_identification_window_tradeoff_cpu2_20261223.json",
+                       "the identification-aware tune with the terms at the end and from T_f on"),
+                      ("tuning/case1_identification_tradeoff_cpu2_20261217.json",
+                       "the identification-aware tune with the term at the end only (before w_param_window)")):
+        if rel not in pg.manifest:
+            continue
         js = pg.json(rel)
         rows = []
         for key, label in (("tracking_only", "tracking-only tune"), ("identification_aware", "identification-aware tune")):
             r = js[key]
             i = r["identification"]
             rows.append([label, METHOD_NAMES.get(r["selected_method"], r["selected_method"]), num(r["tracking_cost"]),
-                         num(r["terms"]["param"]), num(i["Tf"], 3), num(i["worst_after_Tf"]),
+                         num(r["terms"]["param"]), num(r["terms"].get("param_window")), num(i["Tf"], 3),
+                         num(i["worst_after_Tf"]),
                          f"{i['rollouts_within_5pct_after_Tf']} / {i['rollouts']}" if i["worst_after_Tf"] is not None else "–",
                          integer(r["ppb_violations"])])
-        pg.add("## Tracking against identification",
-               f"{pg.host_date(rel)}. Both tunes' selected gains on the identification config's held-out batch "
-               f"(3 s rollouts, the same cost weights): the tracking part of the cost (ISE, effort, torque "
-               f"variation, barrier) and the identification from T_f on. Tracking cost ratio "
-               f"(identification-aware / tracking-only): {num(js['tracking_cost_ratio'], 3)}.",
-               table(["gains", "method", "tracking cost", "identification term", "T_f [s]",
-                      "worst parameter error from T_f on", "rollouts within 5 % from T_f", "violating steps"], rows))
-        heads["tradeoff"] = js
+        if "tradeoff" not in heads:
+            pg.add("## Tracking against identification")
+            heads["tradeoff"] = js
+        pg.add(f"{pg.host_date(rel)}. The selected gains of the tracking-only tune and of {what}, on the "
+               f"identification config's held-out batch of that commit (3 s rollouts, the same cost weights): "
+               f"the tracking part of the cost (ISE, effort, torque variation, barrier) and the identification "
+               f"from T_f on. Tracking cost ratio (identification-aware / tracking-only): "
+               f"{num(js['tracking_cost_ratio'], 3)}.",
+               table(["gains", "method", "tracking cost", "identification term (end)", "identification term (from T_f)",
+                      "T_f [s]", "worst parameter error from T_f on", "rollouts within 5 % from T_f",
+                      "violating steps"], rows))
     rel = "tuning/gradient_alignment_cpu2_20261217.json"
     if rel in pg.manifest:
         js = pg.json(rel)

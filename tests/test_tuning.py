@@ -2,6 +2,7 @@
 and central differences (with and without nested checkpointing), the gradient plan, the
 search methods on known problems, budget accounting, resume, and the written outputs."""
 import copy
+import dataclasses
 import json
 import math
 import re
@@ -261,6 +262,46 @@ def test_cost_terms_are_the_weighted_metrics_and_the_identification_error():
     # the batch's true parameters are the payload-scaled nominal ones
     np.testing.assert_allclose(np.asarray(s.train.theta), np.asarray(s.train.payload)[:, None] * s.built.theta[None],
                                rtol=1e-12)
+
+
+def test_window_term_is_the_error_from_tf_on_recomputed_from_a_recorded_rollout():
+    """w_param_window: the mean over the recorded samples at t >= T_f = T_s + T_c(u) + T_e
+    and the end of the rollout of mean_i ((theta_hat_i - theta_i) / s_i)^2, recomputed in
+    numpy from the same rollouts recorded at every step; a T_f beyond the horizon leaves
+    the end alone; a controller without a predefined time bound refuses the term by name."""
+    from ncptc_jax.controllers.nclptc import log_excess
+
+    cfg = tiny_cfg(nclptc={"Ts": 0.05}, w_param_window=0.7, window_samples=30, Tc_floor=0.001, horizon=0.3)
+    cfg["learning"]["T_e"] = 0.05
+    s = loop.setup(cfg)
+    scn, m, spec = s.built.scenario, s.built.theta.size, s.spec
+    assert scn.steps == 300 and scn.record_every == 10 and spec.window_from == pytest.approx(0.1)
+    dense = dataclasses.replace(scn, record_every=1)
+    theta, sc = np.asarray(s.train.theta), np.asarray(s.train.theta_scale)
+    cap = dict(spec.caps)["Tc"]
+    cost = jax.jit(tuner.make_cost(scn, s.train, spec))  # compiled once: T_c is traced
+
+    @jax.jit
+    def recorded(u):  # the same rollouts recorded at every step
+        gains = jax.vmap(lambda g: tuner.apply(g, u, spec))(s.train.params.gains)
+        return jax.vmap(lambda p: rollout.rollout(dense, p))(s.train.params._replace(gains=gains))
+
+    for excess, n_in in ((0.154, 4), (0.184, 1), (None, 0)):  # T_f 0.255: 4 samples, 0.285: the last, ~100 s: none
+        u = dict(_u0(s), Tc=jnp.asarray(30.0 if excess is None else float(log_excess(excess, cap))))
+        Tf = spec.window_from + float(tuner.constrained(u, spec)["Tc"])
+        _, (terms, _) = cost(u)
+        tr = recorded(u)
+        th, t = np.asarray(tr.record.theta_hat, np.float64)[..., :m], np.asarray(tr.record.t[0], np.float64)
+        per_step = np.mean(((th - theta[:, None]) / sc[:, None]) ** 2, axis=-1)  # (B, steps)
+        final = np.mean(((np.asarray(tr.theta_hat_final, np.float64)[:, :m] - theta) / sc) ** 2, axis=-1)
+        idx = np.arange(0, scn.steps, 10)
+        idx = idx[t[idx] >= Tf - 1e-9]
+        assert idx.size == n_in, (Tf, idx)
+        ref = (per_step[:, idx].sum(axis=1) + final) / (idx.size + 1)
+        np.testing.assert_allclose(np.asarray(terms["param_window"]), 0.7 * ref, rtol=1e-8, err_msg=str(Tf))
+        assert np.all(ref > 0)
+    with pytest.raises(ConfigError, match=re.escape("tuning.w_param_window")):
+        loop.setup(_baseline_cfg("slotine_li", w_param_window=0.7))
 
 
 def test_violation_depth_is_the_integral_of_the_depth_outside():

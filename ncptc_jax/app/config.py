@@ -173,8 +173,11 @@ COMMON: dict[str, dict[str, tuple]] = {
         "horizon": ("float", 2.0, POS), "w_ise": ("float", 1.0, NONNEG), "w_effort": ("float", 1e-4, NONNEG),
         "w_tv": ("float", 1e-5, NONNEG), "w_barrier": ("float", 1e-3, NONNEG),
         # identification-aware cost: the mean squared relative error of the parameters at the
-        # end of the rollout, and the integral of the depth of bound violations
-        "w_param": ("float", 0.0, NONNEG), "w_violation": ("float", 0.0, NONNEG),
+        # end of the rollout, the same averaged from T_f = T_s + T_c + T_e on (NCLPTC with
+        # learning.freeze = 'fixed'; over window_samples evenly spaced samples and the end),
+        # and the integral of the depth of bound violations
+        "w_param": ("float", 0.0, NONNEG), "w_param_window": ("float", 0.0, NONNEG),
+        "window_samples": ("int", 50, _rng(1, 100_000)), "w_violation": ("float", 0.0, NONNEG),
         "seed": ("int", 1, _rng(0, 2**31 - 1)),
     },
     "faults": {

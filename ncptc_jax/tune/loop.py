@@ -63,7 +63,7 @@ class Setup(NamedTuple):
 def spec_from(tc: dict) -> tuner.TuneSpec:
     return tuner.TuneSpec(Tc_floor=tc["Tc_floor"], w_ise=tc["w_ise"], w_effort=tc["w_effort"], w_tv=tc["w_tv"],
                           w_barrier=tc["w_barrier"], w_param=tc["w_param"], w_violation=tc["w_violation"],
-                          per_joint=tc["per_joint"], gamma=tc["gamma"])
+                          w_param_window=tc["w_param_window"], per_joint=tc["per_joint"], gamma=tc["gamma"])
 
 
 def setup(cfg, name: str | None = None) -> Setup:
@@ -78,13 +78,27 @@ def setup(cfg, name: str | None = None) -> Setup:
     if np.all(np.isfinite(lim)):  # the tuning's torque limit replaces the controller's
         cfg["controller"]["tau_max"] = np.minimum(lim, np.asarray(cfg["controller"]["tau_max"], np.float64)).tolist()
     cfg["run"]["horizon"] = tc["horizon"]
-    cfg["run"]["record_every"] = int(round(tc["horizon"] / cfg["run"]["dt"]))
+    steps = int(round(tc["horizon"] / cfg["run"]["dt"]))
+    cfg["run"]["record_every"] = steps
     cfg["learning"]["T_e"] = min(cfg["learning"]["T_e"], tc["horizon"])
     if tc["gamma"] == "diagonal" and name != "nclptc":
         raise config.ConfigError("tuning.gamma", f"'diagonal' is NCLPTC's (learning.Gamma); {name!r} tunes a "
                                  "scalar multiplier of its own Gamma")
+    window_from = 0.0
+    if tc["w_param_window"]:
+        entry = registry.get(name)
+        Tf = entry.time_bound(cfg) if entry.time_bound is not None else None
+        if Tf is None or "Tc" not in tuner.tunable(name):
+            raise config.ConfigError("tuning.w_param_window", "> 0 needs a tuned T_c and a predefined time bound "
+                                     f"T_f = T_s + T_c + T_e (NCLPTC with learning.freeze = 'fixed'); {name!r} with "
+                                     f"freeze = {cfg['learning']['freeze']!r} has none: set it to 0")
+        window_from = Tf - float(cfg[name]["Tc"])
+        every = max(1, steps // tc["window_samples"])
+        while steps % every:
+            every -= 1
+        cfg["run"]["record_every"] = every  # the samples the window term averages (tuner.window_error)
     b = build.build(cfg, name)
-    spec = spec_from(tc)
+    spec = spec_from(tc)._replace(window_from=window_from)
     tmap = tuner.tuning_map(name)
     if hasattr(tmap, "caps_for"):
         spec = spec._replace(caps=tmap.caps_for(b.params.gains, spec))
@@ -440,7 +454,8 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
         "gradient": {**state["calibration"], "why": state["calibration"].get("why", ev.plan.why),
                      "mode": ev.plan.mode, "checkpoint_levels": ev.plan.levels, "residual_mb": ev.plan.residual_mb,
                      "surrogate": tc["grad_surrogate"], "surrogate_width": tuner.as_number(tc["surrogate_width"])},
-        "cost_weights": {k: getattr(spec, k) for k in ("w_ise", "w_effort", "w_tv", "w_barrier", "w_param", "w_violation")},
+        "cost_weights": {k: getattr(spec, k) for k in ("w_ise", "w_effort", "w_tv", "w_barrier", "w_param",
+                                                        "w_param_window", "w_violation")},
         "initial": {"train_cost": state["calibration"]["c0"], "heldout": h0,
                     "gains": tuner.gains_dict(unravel(flat0), spec, name)},
         "methods": methods,

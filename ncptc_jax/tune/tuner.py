@@ -12,8 +12,9 @@ scale: u = 0 is the configured controller's excess over each floor, du a relativ
 The cost of one rollout is a weighted sum of streaming metrics (`cost_terms`): tracking
 ISE, effort, total variation of tau, a barrier on the smallest performance-bound margin,
 and, for an identification-aware tune, the mean squared relative error of the estimated
-parameters at the end of the rollout (floored as the metrics floor it) and the depth of
-bound violations over time. The tuning cost is its mean over a batch (`make_cost`).
+parameters at the end of the rollout (floored as the metrics floor it), the same error
+averaged over the window from T_f = T_s + T_c + T_e on, and the depth of bound violations
+over time. The tuning cost is its mean over a batch (`make_cost`).
 
 Gradients (`value_and_grad`): forward mode (jacfwd: its cost grows with the number of
 variables p, no per-step memory) or reverse mode through the scan (a cost independent of
@@ -63,12 +64,16 @@ class TuneSpec(NamedTuple):
     barrier_level: float = 0.05
     w_param: float = 0.0      # mean over parameters of ((theta_hat_i - theta_i) / s_i)^2 at the end
     w_violation: float = 0.0  # integral of max(0, -margin) dt [s]
+    # mean over the samples from T_f on (the recorded ones at t >= T_f and the end) of the
+    # mean over parameters of ((theta_hat_i - theta_i) / s_i)^2; T_f = window_from + T_c
+    w_param_window: float = 0.0
+    window_from: float = 0.0  # max_j T_s,j + T_e [s] (static; T_c is tuned)
     per_joint: bool = False   # NCLPTC: k, mu, lam, omega one per joint (else one shared scalar each)
     gamma: str = "scalar"     # NCLPTC: 'scalar' one Gamma multiplier, 'diagonal' one per parameter
     caps: tuple = ()          # NCLPTC: ((name, cap of its excess), ...); () = nclptc.CAPS
 
 
-TERMS = ("ise", "effort", "tv", "barrier", "param", "violation")
+TERMS = ("ise", "effort", "tv", "barrier", "param", "param_window", "violation")
 TRACKING_TERMS = ("ise", "effort", "tv", "barrier")
 
 
@@ -145,7 +150,27 @@ def surrogate(scn: rollout.Scenario, kind: str = "softsat", width: float = 0.5) 
     return dataclasses.replace(scn, controller=dataclasses.replace(c, switch=kind, switch_width=float(width)))
 
 
-def cost_terms(met: rollout.Metrics, theta_hat, theta, theta_scale, spec: TuneSpec) -> dict:
+def _rel_sq(theta_hat, theta, theta_scale):
+    """mean_i ((theta_hat_i - theta_i) / s_i)^2 over the arm's parameters (the leading m of
+    theta_hat's last axis: bias terms appended by learning.bias_terms have no true value);
+    a non-finite error counts as 1e6. theta_hat (..., m'), theta and theta_scale (m,)."""
+    rel = (theta_hat[..., : theta.shape[-1]] - theta) / theta_scale
+    return jnp.mean(jnp.where(jnp.isfinite(rel), rel, 1e6) ** 2, axis=-1)
+
+
+def window_error(theta_hat_rec, t, theta_hat, theta, theta_scale, Tf):
+    """The mean squared relative parameter error (`_rel_sq`) averaged over the samples from
+    Tf on: the recorded ones at t >= Tf and the end of the rollout, which always counts, so
+    the window is never empty and a Tf beyond the horizon gives the error at the end (a
+    tune cannot empty the window by lengthening T_c). theta_hat_rec (T, m'), t (T,),
+    theta_hat (m',) the final estimate, theta and theta_scale (m,), Tf a scalar (traced:
+    the mask moves with T_c, its derivative in T_c is 0)."""
+    inside = t >= Tf - 1e-9
+    rec = jnp.where(inside, _rel_sq(theta_hat_rec, theta, theta_scale), 0.0)
+    return (jnp.sum(rec) + _rel_sq(theta_hat, theta, theta_scale)) / (jnp.sum(inside) + 1)
+
+
+def cost_terms(met: rollout.Metrics, theta_hat, theta, theta_scale, spec: TuneSpec, window=None) -> dict:
     """The weighted terms of one rollout's cost, each a scalar (TERMS):
 
     ise, effort, tv: w_ise sum_j int e_j^2, w_effort sum_j int tau_j^2, w_tv sum_j TV(tau_j);
@@ -153,20 +178,25 @@ def cost_terms(met: rollout.Metrics, theta_hat, theta, theta_scale, spec: TuneSp
     param: w_param mean_i ((theta_hat_i - theta_i) / s_i)^2 at the end of the rollout
       (theta_hat (m,), theta (m,) the true parameters, theta_scale (m,) s_i; 0 for a
       controller that estimates nothing, m = 0);
+    param_window: w_param_window x the same error averaged from T_f on (`window_error`;
+      window = (theta_hat_rec (T, m'), t (T,), Tf), needed when w_param_window > 0);
     violation: w_violation int max(0, -margin) dt.
     A weight of 0 gives an exact 0 (no 0 * inf)."""
     z = jnp.zeros((), met.min_margin.dtype)
     w = lambda c, x: (c * x) if c else z
     barrier = jax.nn.softplus((spec.barrier_level - met.min_margin) / spec.barrier_level * 5.0)
-    if theta_hat.shape[-1] and spec.w_param:
-        # the arm's parameters only (bias terms appended by learning.bias_terms have no true value)
-        rel = (theta_hat[: theta.shape[-1]] - theta) / theta_scale
-        param = jnp.mean(jnp.where(jnp.isfinite(rel), rel, 1e6) ** 2)
+    learns = theta_hat.shape[-1] > 0
+    param = _rel_sq(theta_hat, theta, theta_scale) if learns and spec.w_param else z
+    if learns and spec.w_param_window:
+        if window is None:
+            raise ValueError("w_param_window > 0 needs window = (theta_hat_rec, t, Tf)")
+        param_window = window_error(window[0], window[1], theta_hat, theta, theta_scale, window[2])
     else:
-        param = z
+        param_window = z
     return {"ise": w(spec.w_ise, jnp.sum(met.ise)), "effort": w(spec.w_effort, jnp.sum(met.effort)),
             "tv": w(spec.w_tv, jnp.sum(met.tau_tv)), "barrier": w(spec.w_barrier, barrier),
-            "param": w(spec.w_param, param), "violation": w(spec.w_violation, met.violation_depth)}
+            "param": w(spec.w_param, param), "param_window": w(spec.w_param_window, param_window),
+            "violation": w(spec.w_violation, met.violation_depth)}
 
 
 def rollout_cost(terms: dict):
@@ -178,14 +208,22 @@ def make_cost(scn, batch: Batch, spec: TuneSpec, name: str = "nclptc", checkpoin
     """cost(u) -> (mean over the batch of rollout_cost, (terms {name: (B,)}, Metrics (B,))).
 
     The rollouts are vmapped over the batch; checkpoint: the rollout's nested-scan depth
-    (memory of reverse mode only; values unchanged)."""
+    (memory of reverse mode only; values unchanged). With spec.w_param_window the window
+    term reads the recorded theta_hat (scn.record_every sets its samples; loop.setup
+    records tuning.window_samples of them) from T_f = spec.window_from + T_c(u) on."""
     roll = jax.vmap(lambda p: rollout.rollout(scn, p, checkpoint=checkpoint))
 
     def cost(u):
         gains = jax.vmap(lambda g: apply(g, u, spec, name))(batch.params.gains)
         tr = roll(batch.params._replace(gains=gains))
-        terms = jax.vmap(lambda m, th, t, s: cost_terms(m, th, t, s, spec))(tr.metrics, tr.theta_hat_final,
-                                                                          batch.theta, batch.theta_scale)
+        if spec.w_param_window:
+            Tf = spec.window_from + constrained(u, spec, name)["Tc"]
+            one = lambda m, th, t, s, rec, tt: cost_terms(m, th, t, s, spec, (rec, tt, Tf))
+            terms = jax.vmap(one)(tr.metrics, tr.theta_hat_final, batch.theta, batch.theta_scale,
+                                  tr.record.theta_hat, tr.record.t)
+        else:
+            terms = jax.vmap(lambda m, th, t, s: cost_terms(m, th, t, s, spec))(tr.metrics, tr.theta_hat_final,
+                                                                              batch.theta, batch.theta_scale)
         return jnp.mean(rollout_cost(terms)), (terms, tr.metrics)
 
     return cost
