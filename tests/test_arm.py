@@ -151,6 +151,9 @@ def test_recursive_dynamics_against_mujoco_c(source):
     fb = jax.jit(a.bias)
     fYb = jax.jit(a.regressor)
     th = jnp.asarray(a.theta_base)
+    fHdot = jax.jit(lambda q, qd: jax.jvp(lambda qq: a.mass_matrix(th, qq), (q,), (qd,))[1])
+    fLS = jax.jit(a.lagrangian_split_regressor)
+    fSS = jax.jit(a.split_regressor)
     for _ in range(12):
         q, qd, v, acc = (rng.uniform(-2, 2, a.n) for _ in range(4))
         tau, M, bias = mujoco_reference(a.xml, q, qd, acc)
@@ -163,10 +166,10 @@ def test_recursive_dynamics_against_mujoco_c(source):
         np.testing.assert_allclose(fY(Q, QD, V, ACC), fL(Q, QD, V, ACC), atol=1e-10)
         Y1, Y2 = fS(Q, QD)
         np.testing.assert_allclose(Y1 @ a.theta_full, M @ qd, atol=1e-10)
-        Hdot = jax.jvp(lambda qq: a.mass_matrix(th, qq), (Q,), (QD,))[1]
+        Hdot = fHdot(Q, QD)
         np.testing.assert_allclose(Y2 @ a.theta_full, bias - np.asarray(Hdot) @ qd, atol=1e-9)
-        b1, b2 = a.lagrangian_split_regressor(Q, QD)
-        s1, s2 = a.split_regressor(Q, QD)
+        b1, b2 = fLS(Q, QD)
+        s1, s2 = fSS(Q, QD)
         np.testing.assert_allclose(s1, b1, atol=1e-10)
         np.testing.assert_allclose(s2, b2, atol=1e-10)
 

@@ -104,9 +104,11 @@ def test_excitation_ring_matches_full_window():
     ex = learning.excitation_init(m, K, jnp.float64)
     rng = np.random.default_rng(3)
     Ws = [jnp.asarray(rng.normal(size=(2, m))) for _ in range(40)]
+    step = jax.jit(lambda ex, W: learning.excitation_step(g, ex, W, jnp.zeros(2), 0.0, 1.0, B, "fixed"))
+    window = jax.jit(lambda ex: learning.window(ex)[0])
     for k, W in enumerate(Ws):
-        ex = learning.excitation_step(g, ex, W, jnp.zeros(2), 0.0, 1.0, B, "fixed")
-        Theta = np.asarray(learning.window(ex)[0])
+        ex = step(ex, W)
+        Theta = np.asarray(window(ex))
         steps_in = (k + 1) if k + 1 <= K * B - 1 else (K - 1) * B + ((k + 1) % B)
         expect = sum(np.asarray(w.T @ w) for w in Ws[k + 1 - steps_in:k + 1])
         np.testing.assert_allclose(Theta, expect, rtol=1e-12, atol=1e-12)

@@ -21,6 +21,7 @@ SLOW = {"01_reproduce_paper", "03_gain_tuning"}  # a minute or more each on a 2-
 def test_notebook_executes(path, monkeypatch):
     monkeypatch.setenv("NCPTC_SHORT", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
-    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    # one device, as a user's kernel has; LLVM at -O0 as the rest of the suite (tests/conftest.py)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")
     nb = nbformat.read(path, as_version=4)
     NotebookClient(nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(NB_DIR)}}).execute()

@@ -296,7 +296,9 @@ def test_two_processes_give_the_same_table_as_one(tmp_path):
     app_sweep.run_sweep(load(path), one, n=10, chunk=4, progress=False, figures=False)
     two = tmp_path / "two"
     port = _free_port()
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    # the compiler flags of this process (tests/conftest.py), with two devices each
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f)
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {flags}", "JAX_PLATFORMS": "cpu"}
     env.pop("JAX_ENABLE_X64", None)
     cmd = [sys.executable, "-m", "ncptc_jax.cli", "sweep", str(path), "--n", "10", "--chunk", "4", "--out", str(two),
            "--no-progress", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]

@@ -87,12 +87,14 @@ def _central(cost, flat0, unravel, idx, h=1e-5):
     return (c[0::2] - c[1::2]) / (2 * h)
 
 
-@pytest.mark.parametrize("levels", [pytest.param((1, 2), marks=pytest.mark.slow, id="depth1-2"),
-                                    pytest.param((3,), marks=[pytest.mark.slow, pytest.mark.extended], id="depth3")])
+@pytest.mark.parametrize("levels", [pytest.param((2,), marks=pytest.mark.slow, id="depth2"),
+                                    pytest.param((1, 3), marks=[pytest.mark.slow, pytest.mark.extended], id="depth1-3")])
 def test_checkpointed_reverse_equals_forward_mode_and_central_differences(levels):
     """Reverse mode at each checkpoint depth of `levels` (1: the plain scan) equals forward
     mode, and forward mode equals central differences (the depths share one forward
-    gradient and one difference batch, so each is compiled once)."""
+    gradient and one difference batch, so each is compiled once). CI runs depth 2, the
+    checkpointed rollout; the plain scan's reverse mode is JAX's own and nested_scan's
+    depths are checked on a small loop above."""
     s = loop.setup(tiny_cfg())
     scn = tuner.surrogate(s.built.scenario, "softsat")
     u0 = _u0(s)
@@ -115,23 +117,22 @@ def test_checkpointed_reverse_equals_forward_mode_and_central_differences(levels
 @pytest.mark.slow
 def test_high_dimensional_map_gradients_agree():
     """Per-joint k, mu, lam, omega, a diagonal Gamma and T_c (16 variables on the 2-link
-    arm): reverse mode with checkpointing equals forward mode, and central differences on
-    the Gamma entries (the variables the scalar map does not have)."""
+    arm): reverse mode with checkpointing equals central differences in every coordinate
+    (forward mode equals reverse mode at every depth in the test above; the per-joint map
+    changes the variables, not the differentiation)."""
     s = loop.setup(tiny_cfg(per_joint=True, gamma="diagonal"))
     u0 = _u0(s)
     assert u0["k"].shape == (2,) and u0["Gamma"].shape == (7,)
     flat0, unravel = jax.flatten_util.ravel_pytree(u0)
     assert flat0.size == 4 * 2 + 7 + 1
     scn = tuner.surrogate(s.built.scenario, "softsat")
-    v, _, gf = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec), "forward"))(u0)
-    gr = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec, checkpoint=2), "reverse"))(u0)[2]
-    gf, gr = (np.asarray(jax.flatten_util.ravel_pytree(g)[0]) for g in (gf, gr))
-    np.testing.assert_allclose(gr, gf, rtol=1e-9, atol=1e-14 * np.abs(gf).max())
+    v, _, gr = jax.jit(tuner.value_and_grad(tuner.make_cost(scn, s.train, s.spec, checkpoint=2), "reverse"))(u0)
+    gr = np.asarray(jax.flatten_util.ravel_pytree(gr)[0])
+    assert np.all(np.isfinite(gr)) and np.all(gr[[i for i in range(flat0.size)
+                                                 if unravel(jnp.eye(flat0.size)[i])["Gamma"].any()]] != 0)
     cost = tuner.make_cost(scn, s.train, s.spec)
-    v = float(v)  # the cost at u0, from the forward pass above (no separate compile)
-    idx = [i for i in range(flat0.size) if unravel(jnp.eye(flat0.size)[i])["Gamma"].any()]
-    assert len(idx) == 7
-    np.testing.assert_allclose(gf[idx], _central(cost, flat0, unravel, idx), rtol=2e-3, atol=1e-9 + 1e-6 * v)
+    v = float(v)  # the cost at u0, from the reverse pass above (no separate compile)
+    np.testing.assert_allclose(gr, _central(cost, flat0, unravel, range(flat0.size)), rtol=2e-3, atol=1e-9 + 1e-6 * v)
 
 
 def test_plan_picks_the_mode_by_variables_and_the_depth_by_memory():
@@ -622,7 +623,9 @@ def test_baseline_gradients_against_central_differences(name):
 
 @pytest.mark.slow
 def test_baseline_tune_writes_a_runnable_config():
-    cfg = _baseline_cfg("composite_learning", methods=["gradient", "random"])
+    # random search alone: a baseline's gradients are checked against central differences
+    # above, and the gradient search is one code path for every controller (tiny_run's)
+    cfg = _baseline_cfg("composite_learning", methods=["random"])
     res = loop.run_tuning(cfg)
     assert res["controller"] == "composite_learning"
     tuned = res["tuned_config"]
@@ -711,17 +714,26 @@ def test_tuned_config_of_a_config_with_scalar_per_joint_fields(tmp_path):
 @pytest.mark.slow
 def test_sharded_batches_give_the_unsharded_result():
     """tuning.shard: the training and held-out batches split over every local device (4
-    forced host devices, tests/conftest.py) give the same tune as on one, to float rounding."""
+    forced host devices, tests/conftest.py) give the programs a tune runs (the training
+    cost and its gradient, the held-out cost and its terms) the values they have on one
+    device, to float rounding, so every method's search is the same (its steps are
+    functions of these numbers alone)."""
     D = len(jax.local_devices())
     assert D >= 2, "tests/conftest.py forces 4 host devices unless XLA_FLAGS is set otherwise"
-    kw = dict(batch=D, heldout=D, budget=24.0, screen=1, methods=["gradient"])  # screening, adam, held-out
-    one = loop.run_tuning(tiny_cfg(shard="off", **kw))
-    s = loop.setup(tiny_cfg(shard="auto", **kw))
-    assert len(s.train.params.q0.sharding.device_set) == D
-    many = loop.run_tuning(tiny_cfg(shard="auto", **kw))
-    for m in one["methods"]:
-        a, b = one["methods"][m], many["methods"][m]
-        assert a["spent"] == b["spent"]
-        np.testing.assert_allclose(a["train_cost"], b["train_cost"], rtol=1e-10)
-        np.testing.assert_allclose(a["heldout"]["cost"], b["heldout"]["cost"], rtol=1e-10)
-        np.testing.assert_allclose(np.asarray(a["gains"]["k"]), np.asarray(b["gains"]["k"]), rtol=1e-8)
+    kw = dict(batch=D, heldout=D)
+    one, many = loop.setup(tiny_cfg(shard="off", **kw)), loop.setup(tiny_cfg(shard="auto", **kw))
+    assert len(many.train.params.q0.sharding.device_set) == D
+    assert len(many.held.params.q0.sharding.device_set) == D and len(one.train.params.q0.sharding.device_set) == 1
+    u0 = _u0(one)
+    flat0 = jax.flatten_util.ravel_pytree(u0)[0]
+    ev1, evD = loop.evaluators(one, u0), loop.evaluators(many, u0)
+    for x in (flat0, flat0 + 0.3 * jnp.linspace(-1.0, 1.0, flat0.size)):
+        (v1, g1), (vD, gD) = ev1.grad(x[None]), evD.grad(x[None])  # the training cost and its gradient
+        np.testing.assert_allclose(vD, v1, rtol=1e-10)
+        np.testing.assert_allclose(gD, g1, rtol=1e-8, atol=1e-12 * np.abs(g1).max())
+        assert np.all(np.isfinite(g1)) and np.abs(g1).max() > 0
+        c1, (t1, _) = ev1.heldout(x)
+        cD, (tD, _) = evD.heldout(x)
+        np.testing.assert_allclose(float(cD), float(c1), rtol=1e-10)
+        for k in tuner.TERMS:
+            np.testing.assert_allclose(np.asarray(tD[k]), np.asarray(t1[k]), rtol=1e-10, atol=1e-300, err_msg=k)
