@@ -64,7 +64,7 @@ def main(argv=None):
         "command": "python benchmarks/tuning_seeds.py " + " ".join(argv), "config": a.config,
         "device": str(jax.devices()[0].device_kind), "host": platform.node(),
         "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
-        "curve_fields": ["fre", "wall_s", "best_heldout"], "runs": []}
+        "curve_fields": list(loop.CURVE_FIELDS), "runs": []}
     done = {r["seed"] for r in res["runs"]}
     for sd in seeds:
         if sd in done:
@@ -72,8 +72,9 @@ def main(argv=None):
         row = run_seed(a.config, sd)
         res["runs"].append(row)
         atomic_write_json(out, res)
+        third = row["gradient_best_heldout_at_third"]  # None: no point of the curve by then
         print(f"seed {sd}: CMA-ES final held-out {row['cma_es']['heldout']:.4e}; gradient final "
-              f"{row['gradient']['heldout']:.4e}, at a third {row['gradient_best_heldout_at_third']:.4e}, "
+              f"{row['gradient']['heldout']:.4e}, at a third {third if third is None else f'{third:.4e}'}, "
               f"reached CMA-ES's final at {row['gradient_reached_cma_final_at_fre']} FRE", flush=True)
     print(f"-> {out}")
 

@@ -695,6 +695,7 @@ def page_tuning(pg: Page) -> dict:
                        "reach": {m: first_reaching(js["curves"][m], cma_final) for m in ms if m != "cma_es"},
                        "cma_budget": cma_budget, "variables": js["variables"]}
     # the window-term tune first (docs/tuning.md quotes it), then the one before the term
+    header = False
     for rel, what in (("tuning/case1_identification_window_tradeoff_cpu2_20261223.json",
                        "the identification-aware tune with the terms at the end and from T_f on"),
                       ("tuning/case1_identification_tradeoff_cpu2_20261217.json",
@@ -711,9 +712,9 @@ def page_tuning(pg: Page) -> dict:
                          num(i["worst_after_Tf"]),
                          f"{i['rollouts_within_5pct_after_Tf']} / {i['rollouts']}" if i["worst_after_Tf"] is not None else "–",
                          integer(r["ppb_violations"])])
-        if "tradeoff" not in heads:
+        if not header:
             pg.add("## Tracking against identification")
-            heads["tradeoff"] = js
+            header = True
         pg.add(f"{pg.host_date(rel)}. The selected gains of the tracking-only tune and of {what}, on the "
                f"identification config's held-out batch of that commit (3 s rollouts, the same cost weights): "
                f"the tracking part of the cost (ISE, effort, torque variation, barrier) and the identification "
@@ -771,7 +772,7 @@ def page_tuning(pg: Page) -> dict:
         if rel not in pg.manifest:
             continue
         js = pg.json(rel)
-        rows, met = [], 0
+        rows, met, lower = [], 0, 0
         runs = [dict(r, gcurve=r["gradient"]["curve"]) for r in js["runs"]]
         if shipped + ".json" in pg.manifest:  # the config's own seed: its shipped tune (a section above)
             sj = pg.json(shipped + ".json")
@@ -779,7 +780,6 @@ def page_tuning(pg: Page) -> dict:
                             **{m: {"heldout": sj["methods"][m]["heldout"]["cost"], "spent": sj["methods"][m]["spent"],
                                    "heldout_violating_rollouts": sj["methods"][m]["heldout"]["violating_rollouts"]}
                                for m in ("gradient", "cma_es")}})
-        lower = 0
         for r in runs:  # every run's figures from its curve, the shipped tune's as the study's
             target, budget = r["cma_es"]["heldout"], r["cma_es"]["spent"]
             reach = first_reaching(r["gcurve"], target)
@@ -801,7 +801,6 @@ def page_tuning(pg: Page) -> dict:
                table(["seed", "CMA-ES final held-out", "gradient final held-out", "gradient against CMA-ES",
                       "gradient's best at a third of the budget", "FRE at which the gradient reached CMA-ES's final",
                       "within a third", "held-out violating rollouts (gradient / CMA-ES)"], rows))
-        heads.setdefault("seeds", {})[rel] = {"met": met, "lower": lower, "n": len(rows)}
     for rel, title, what in VARIANT_FILES:
         if rel not in pg.manifest:
             continue

@@ -1,8 +1,8 @@
 import os
 
 # 4 host devices for the sharding tests; LLVM at -O0: the suite is bound by XLA's compile
-# time (most tests compile a program and run it for a few steps), which -O0 cuts by about
-# a third, and the tests compare values, never speed (benchmarks/ measures that)
+# time (most tests compile a program and run it for a few steps), which -O0 shortens, and
+# the tests compare values, never speed (benchmarks/ measures that)
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0")
 import jax  # noqa: E402
 
