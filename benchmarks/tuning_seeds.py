@@ -30,8 +30,8 @@ from ncptc_jax.app.io import atomic_write_json
 from ncptc_jax.tune import loop
 
 
-def run_seed(cfg_path: str, seed: int, methods=("gradient", "cma_es")) -> dict:
-    cfg = config.load(cfg_path, {"tuning.seed": seed, "tuning.methods": list(methods)})
+def run_seed(cfg_path: str, seed: int, methods=("gradient", "cma_es"), overrides=None) -> dict:
+    cfg = config.load(cfg_path, {**(overrides or {}), "tuning.seed": seed, "tuning.methods": list(methods)})
     t = time.perf_counter()
     r = loop.run_tuning(cfg)
     row = {"seed": seed, "wall_s": time.perf_counter() - t, "gradient_calibration": r["gradient"],
@@ -57,19 +57,23 @@ def main(argv=None):
     ap.add_argument("--config", default="configs/case1_regulation.toml")
     ap.add_argument("--seeds", default="2,3,4,5", help="tuning.seed values, comma-separated")
     ap.add_argument("--out", default="out/tuning_seeds.json")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a config override (VALUE in TOML: true, 0.2, [0.5, 0.1], \"x\"); repeatable")
     a = ap.parse_args(argv)
+    import tomllib
+    overrides = {k: tomllib.loads(f"v = {v}")["v"] for k, v in (x.split("=", 1) for x in a.set)}
     seeds = [int(s) for s in a.seeds.split(",")]
     out = Path(a.out)
     res = json.loads(out.read_text()) if out.exists() else {
         "command": "python benchmarks/tuning_seeds.py " + " ".join(argv), "config": a.config,
         "device": str(jax.devices()[0].device_kind), "host": platform.node(),
         "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
-        "curve_fields": list(loop.CURVE_FIELDS), "runs": []}
+        "overrides": overrides, "curve_fields": list(loop.CURVE_FIELDS), "runs": []}
     done = {r["seed"] for r in res["runs"]}
     for sd in seeds:
         if sd in done:
             continue
-        row = run_seed(a.config, sd)
+        row = run_seed(a.config, sd, overrides=overrides)
         res["runs"].append(row)
         atomic_write_json(out, res)
         third = row["gradient_best_heldout_at_third"]  # None: no point of the curve by then

@@ -232,6 +232,48 @@ def test_per_joint_and_diagonal_maps_hold_elementwise_and_round_trip():
     assert len(b2["learning"]["Gamma"]) == 7
 
 
+def test_k_acts_only_through_omega_k_and_tune_k_false_holds_it():
+    """NCLPTC's closed loop depends on (k, omega) only through omega k (phi's gain), so the
+    six-variable map has one redundant direction; tuning.tune_k = false removes it, holding
+    the configured k, and reproduces the same costs."""
+    s = loop.setup(tiny_cfg())
+    roll = jax.jit(jax.vmap(lambda p: rollout.rollout(s.built.scenario, p).metrics.ise))
+    g0 = s.train.params.gains
+    base = np.asarray(roll(s.train.params))
+    for c in (0.1, 7.0):  # (k, omega) -> (c k, omega / c): the same loop
+        smc = g0.smc._replace(k=g0.smc.k * c, omega=g0.smc.omega / c)
+        same = np.asarray(roll(s.train.params._replace(gains=g0._replace(smc=smc))))
+        np.testing.assert_allclose(same, base, rtol=1e-10)
+    smc = g0.smc._replace(k=g0.smc.k * 2.0)  # k alone: another loop
+    assert not np.allclose(np.asarray(roll(s.train.params._replace(gains=g0._replace(smc=smc)))), base, rtol=1e-6)
+
+    for per_joint in (False, True):
+        s1, s2 = loop.setup(tiny_cfg(per_joint=per_joint)), loop.setup(tiny_cfg(per_joint=per_joint, tune_k=False))
+        assert tuner.tunable("nclptc", s2.spec) == ("mu", "lam", "omega", "Tc", "Gamma")
+        u1, u2 = _u0(s1), _u0(s2)
+        assert set(u1) - set(u2) == {"k"}
+        c1 = jax.jit(lambda u: tuner.make_cost(s1.built.scenario, s1.train, s1.spec)(u)[0])
+        c2 = jax.jit(lambda u: tuner.make_cost(s2.built.scenario, s2.train, s2.spec)(u)[0])
+        assert float(c2(u2)) == pytest.approx(float(c1(u1)), rel=1e-12)
+        k0 = np.asarray(s2.built.params.gains.smc.k, np.float64)
+        rng = np.random.default_rng(3)
+        for _ in range(5):  # any u: k stays the configured one, the constraints hold, the loop is the 6-variable map's
+            u = {k: jnp.asarray(v + rng.normal(size=np.shape(v))) for k, v in u2.items()}
+            c = {k: np.asarray(v, np.float64) for k, v in tuner.constrained(u, s2.spec).items()}
+            np.testing.assert_allclose(c["k"], k0 if per_joint else k0.mean(), rtol=1e-12)
+            iota = c["lam"] / (1 + c["mu"])
+            assert np.all(c["omega"] >= (1 / (c["k"] * (iota - 1)) + np.exp(c["lam"] / (2 * np.e)) / c["k"]) * (1 - 1e-12))
+            from ncptc_jax.controllers.nclptc import log_excess
+
+            kk = np.broadcast_to(c["k"], np.shape(u2["omega"]))
+            u6 = dict(u, k=jnp.asarray(log_excess(kk - s1.spec.k_min, dict(s1.spec.caps)["k"])))
+            assert float(c2(u)) == pytest.approx(float(c1(u6)), rel=1e-9)
+        out = loop.tuned_config(s2.cfg["_raw"], u2, s2.spec)
+        np.testing.assert_allclose(out["nclptc"]["k"], k0 if per_joint else k0.mean(), rtol=1e-12)
+    with pytest.raises(ConfigError, match="tuning.tune_k"):
+        loop.setup(_baseline_cfg("slotine_li", tune_k=False))
+
+
 def test_diagonal_gamma_is_nclptcs_and_a_gamma_list_must_match_the_parameters():
     cfg = tiny_cfg(gamma="diagonal")
     cfg["controller"]["name"] = "slotine_li"

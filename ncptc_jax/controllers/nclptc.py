@@ -266,6 +266,11 @@ class PredefinedTimeTuning:
         Tc    = Tc_floor + E(u_Tc)                          ->  Tc >= the user's floor
         Gamma = Gamma_0 E(u_Gamma)   (a multiplier of the configured per-parameter Gamma)
 
+    k acts on the loop only through omega k (the gain of phi, laws/sliding.py), and the
+    omega bound is omega k >= 1/(iota - 1) + e^{lam/2e}, free of k: (k, omega) -> (c k,
+    omega / c) is the same controller, so u_k is a redundant direction. With spec.k_fixed
+    (tuning.tune_k = false) u has no k and k is the configured value (static).
+
     The caps keep every gain finite and inside the config's ranges for any u. spec: the tuner's TuneSpec
     (k_min, mu_min, iota_margin_min, Tc_floor; per_joint: k, mu, lam, omega one per joint
     (n,), else one shared scalar each; gamma: 'scalar', one multiplier, or 'diagonal', one
@@ -293,7 +298,8 @@ class PredefinedTimeTuning:
     def init_u(self, gains, spec):
         ex = self.excesses(gains, spec)
         C = dict(spec.caps) if spec.caps else CAPS
-        out = {key: log_excess(ex[key], C[key]) for key in ("k", "mu", "lam", "omega")}
+        keys = ("mu", "lam", "omega") if spec.k_fixed else ("k", "mu", "lam", "omega")
+        out = {key: log_excess(ex[key], C[key]) for key in keys}
         out = {key: (v.tolist() if spec.per_joint else float(v)) for key, v in out.items()}
         out["Tc"] = float(log_excess(ex["Tc"], C["Tc"]))
         m = int(np.shape(gains.learn.Gamma)[0])
@@ -304,7 +310,11 @@ class PredefinedTimeTuning:
     def constrained(self, u, spec):
         C = dict(spec.caps) if spec.caps else CAPS
         E = lambda key: capped_exp(u[key], C[key])
-        k = spec.k_min + E("k")
+        if spec.k_fixed:
+            kf = np.asarray(spec.k_fixed, np.float64)
+            k = jnp.asarray(kf if spec.per_joint else float(np.mean(kf)), u["Tc"].dtype)
+        else:
+            k = spec.k_min + E("k")
         mu = spec.mu_min + E("mu")
         lam = (1.0 + mu) * (1.0 + spec.iota_margin_min + E("lam"))
         omega = omega_bound(k, lam, mu) + E("omega")

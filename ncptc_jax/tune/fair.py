@@ -53,7 +53,7 @@ def tune_one(cfg, name, budget, ckpt, progress=None):
     of comparison_tuned.json and the tuned config (a TOML dict)."""
     c = copy.deepcopy(cfg)
     c["controller"]["name"] = name
-    c["tuning"] = dict(c["tuning"], methods=["cma_es"], per_joint=False, gamma="scalar")
+    c["tuning"] = dict(c["tuning"], methods=["cma_es"], per_joint=False, gamma="scalar", tune_k=True)
     t0 = time.perf_counter()
     res = loop.run_tuning(c, checkpoint=JsonCheckpoint(ckpt), resume=True, progress=progress, budget=budget)
     wall = time.perf_counter() - t0

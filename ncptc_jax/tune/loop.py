@@ -84,6 +84,9 @@ def setup(cfg, name: str | None = None) -> Setup:
     if tc["gamma"] == "diagonal" and name != "nclptc":
         raise config.ConfigError("tuning.gamma", f"'diagonal' is NCLPTC's (learning.Gamma); {name!r} tunes a "
                                  "scalar multiplier of its own Gamma")
+    if not tc["tune_k"] and name != "nclptc":
+        raise config.ConfigError("tuning.tune_k", f"false holds NCLPTC's k (which acts only through omega k); "
+                                 f"{name!r} tunes multipliers of its own gains: leave it true")
     window_from = 0.0
     if tc["w_param_window"]:
         entry = registry.get(name)
@@ -102,6 +105,8 @@ def setup(cfg, name: str | None = None) -> Setup:
     tmap = tuner.tuning_map(name)
     if hasattr(tmap, "caps_for"):
         spec = spec._replace(caps=tmap.caps_for(b.params.gains, spec))
+    if not tc["tune_k"]:
+        spec = spec._replace(k_fixed=tuple(np.asarray(b.params.gains.smc.k, np.float64).ravel().tolist()))
     q_d0 = references.derivatives(b.params.ref, jnp.asarray(0.0, b.params.q0.dtype))[0]
     ktr, kho = jax.random.split(jax.random.PRNGKey(tc["seed"]))
     train = tuner.make_batch(b.params, tc["batch"], ktr, tc["e0_spread"], tc["payload_spread"], q_d0, b.theta)
@@ -447,7 +452,7 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
         sel = min(methods, key=finite)
     u_sel = unravel(jnp.asarray(state["methods"][sel]["best_u"], b.dtype))
     h_sel = methods[sel]["heldout"]
-    names = [k for k in tuner.tunable(name)]
+    names = [k for k in tuner.tunable(name, spec)]
     return {
         "controller": name, "config": s.cfg.get("_path"), "device": str(jax.devices()[0].device_kind),
         "variables": int(flat0.size), "tunable": names, "budget_fre": budget,

@@ -71,6 +71,9 @@ class TuneSpec(NamedTuple):
     per_joint: bool = False   # NCLPTC: k, mu, lam, omega one per joint (else one shared scalar each)
     gamma: str = "scalar"     # NCLPTC: 'scalar' one Gamma multiplier, 'diagonal' one per parameter
     caps: tuple = ()          # NCLPTC: ((name, cap of its excess), ...); () = nclptc.CAPS
+    # NCLPTC: the configured k held fixed (one number, or one per joint with per_joint) instead
+    # of tuned; () tunes k. k enters the law only through omega k (nclptc.PredefinedTimeTuning)
+    k_fixed: tuple = ()
 
 
 TERMS = ("ise", "effort", "tv", "barrier", "param", "param_window", "violation")
@@ -98,9 +101,11 @@ def tuning_map(name: str):
     return registry.get(name).tuning
 
 
-def tunable(name: str) -> tuple:
-    """The names of u for controller `name`."""
-    return tuple(tuning_map(name).names)
+def tunable(name: str, spec: TuneSpec | None = None) -> tuple:
+    """The names of u for controller `name` (with `spec`: NCLPTC without k where
+    spec.k_fixed holds it)."""
+    names = tuple(tuning_map(name).names)
+    return tuple(n for n in names if not (n == "k" and spec is not None and spec.k_fixed))
 
 
 def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
