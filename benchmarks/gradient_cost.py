@@ -12,13 +12,12 @@ residual memory (tune/tuner.py: plan_gradient) and what grad_mode = 'auto' picks
 Problems: case1_scalar (Case 1, 6 variables), case1_high (per-joint k, mu, lam, omega, a
 diagonal Gamma and T_c: 16 variables), vp6242_high (the VP-6242 with the same map, on its
 recursive dynamics as configs/tuning/vp6242_high.toml: 71 variables; --vp-horizon shortens
-its horizon). `--skip vp6242_high:forward` leaves out one problem's mode (71 tangents make
+its horizon). --batch replaces the configs' training batch (a GPU is latency-bound at 8). `--skip vp6242_high:forward` leaves out one problem's mode (71 tangents make
 the forward-mode program slow to compile on a CPU).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import subprocess
 import time
@@ -51,9 +50,11 @@ def _timed(f, x, repeat):
     return float(np.median(ts)), compile_s, ts
 
 
-def measure(name, modes, repeat, vp_horizon, skip=()):
+def measure(name, modes, repeat, vp_horizon, skip=(), batch=0):
     path, ov = PROBLEMS[name]
     ov = dict(ov)
+    if batch:
+        ov["tuning.batch"] = batch
     if name.startswith("vp6242") and vp_horizon:
         ov["tuning.horizon"] = vp_horizon
     cfg = config.load(path, ov)
@@ -93,6 +94,7 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--vp-horizon", type=float, default=0.0, help="[s]; 0: the config's tuning.horizon")
     ap.add_argument("--skip", default="", help="PROBLEM:MODE,... left out")
+    ap.add_argument("--batch", type=int, default=0, help="the training batch; 0: the config's tuning.batch")
     a = ap.parse_args(argv)
     modes = [m for m in a.modes.split(",") if m]
     res = {"command": "python benchmarks/gradient_cost.py " + " ".join(argv),
@@ -100,7 +102,7 @@ def main(argv=None):
            "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
            "problems": {}}
     for name in a.problems.split(","):
-        res["problems"][name] = measure(name, modes, a.repeat, a.vp_horizon, set(a.skip.split(",")))
+        res["problems"][name] = measure(name, modes, a.repeat, a.vp_horizon, set(a.skip.split(",")), a.batch)
         atomic_write_json(Path(a.out), res)
     print(f"-> {a.out}")
 

@@ -774,12 +774,14 @@ def page_tuning(pg: Page) -> dict:
         js = pg.json(rel)
         rows, met, lower = [], 0, 0
         runs = [dict(r, gcurve=r["gradient"]["curve"]) for r in js["runs"]]
-        if shipped + ".json" in pg.manifest:  # the config's own seed: its shipped tune (a section above)
+        if shipped and shipped + ".json" in pg.manifest:  # the config's own seed: its shipped tune (a section above)
             sj = pg.json(shipped + ".json")
             runs.insert(0, {"seed": _tuning_seed(ROOT / sj["config"]), "shipped": True, "gcurve": sj["curves"]["gradient"],
                             **{m: {"heldout": sj["methods"][m]["heldout"]["cost"], "spent": sj["methods"][m]["spent"],
-                                   "heldout_violating_rollouts": sj["methods"][m]["heldout"]["violating_rollouts"]}
+                                   "heldout_violating_rollouts": sj["methods"][m]["heldout"]["violating_rollouts"],
+                                   "gains": sj["methods"][m]["gains"]}
                                for m in ("gradient", "cma_es")}})
+        scalar_k = all(isinstance(r[m]["gains"]["k"], float) for r in runs for m in ("gradient", "cma_es"))
         for r in runs:  # every run's figures from its curve, the shipped tune's as the study's
             target, budget = r["cma_es"]["heldout"], r["cma_es"]["spent"]
             reach = first_reaching(r["gcurve"], target)
@@ -791,16 +793,21 @@ def page_tuning(pg: Page) -> dict:
                          pct(r["gradient"]["heldout"] / target - 1, 2), num(cost_at(r["gcurve"], budget / 3), 4),
                          integer(reach) if reach is not None else "never", "yes" if ok else "no",
                          f"{integer(r['gradient']['heldout_violating_rollouts'])} / "
-                         f"{integer(r['cma_es']['heldout_violating_rollouts'])}"])
+                         f"{integer(r['cma_es']['heldout_violating_rollouts'])}"]
+                        + ([f"{num(r[m]['gains']['k'], 3)} / {num(r[m]['gains']['k'] * r[m]['gains']['omega'], 3)}"
+                            for m in ("gradient", "cma_es")] if scalar_k else []))
         pg.add(title,
                f"{pg.host_date(rel)}. `{js['command']}`: {what} with `tuning.seed` changed, the gradient tuner "
                "and CMA-ES only, at the table's budget. The seed draws the training and held-out batches and both "
                "methods' randomness, so each row is a paired comparison on its own problem instance. The "
                f"gradient's final held-out cost is at most CMA-ES's in {lower} of {len(rows)} seeds; its curve "
-               f"reached CMA-ES's final held-out cost within a third of CMA-ES's budget in {met} of {len(rows)}.",
+               f"reached CMA-ES's final held-out cost within a third of CMA-ES's budget in {met} of {len(rows)}."
+               + (" The last two columns are each method's selected k and ωk: k acts on the loop only through ωk "
+                  "([gain tuning](../tuning.md#what-is-tuned-constraints-by-construction))." if scalar_k else ""),
                table(["seed", "CMA-ES final held-out", "gradient final held-out", "gradient against CMA-ES",
                       "gradient's best at a third of the budget", "FRE at which the gradient reached CMA-ES's final",
-                      "within a third", "held-out violating rollouts (gradient / CMA-ES)"], rows))
+                      "within a third", "held-out violating rollouts (gradient / CMA-ES)"]
+                     + (["k / ωk, gradient", "k / ωk, CMA-ES"] if scalar_k else []), rows))
     for rel, title, what in VARIANT_FILES:
         if rel not in pg.manifest:
             continue
@@ -853,7 +860,11 @@ SEEDS_FILES = (("tuning/case1_seeds_gradient_cma_cpu2_20261223.json", "## The si
                 TUNES[0][0], "the shipped Case 1 table (6 variables)"),
                ("tuning/case1_high_seeds_gradient_cma_cpu2_20261223.json",
                 "## The sixteen-variable comparison over seeds", TUNES[3][0],
-                "`configs/tuning/case1_high.toml` (16 variables)"))
+                "`configs/tuning/case1_high.toml` (16 variables)"),
+               ("tuning/case1_seeds_fixed_k_gradient_cma_cpu2_20261223.json",
+                "## The comparison over seeds with k held (five variables)", None,
+                "the shipped Case 1 table with `tuning.tune_k = false` (k held at the configured 5, so μ, λ, ω, T_c "
+                "and Γ, 5 variables; seed 1 is the table's own seed)"))
 
 SWEEPS = (("sweep/case1_sweep_n10000_{}_cpu2_20261217", "Case 1 at its full horizon: the shipped `[sweep]` table",
            "configs/case1_regulation.toml"),)
