@@ -12,8 +12,9 @@ residual memory (tune/tuner.py: plan_gradient) and what grad_mode = 'auto' picks
 Problems: case1_scalar (Case 1, 6 variables), case1_high (per-joint k, mu, lam, omega, a
 diagonal Gamma and T_c: 16 variables), vp6242_high (the VP-6242 with the same map, on its
 recursive dynamics as configs/tuning/vp6242_high.toml: 71 variables; --vp-horizon shortens
-its horizon). --batch replaces the configs' training batch (a GPU is latency-bound at 8). `--skip vp6242_high:forward` leaves out one problem's mode (71 tangents make
-the forward-mode program slow to compile on a CPU).
+its horizon; --batch replaces the configs' training batch). `--skip vp6242_high:forward`
+leaves out one problem's mode (71 tangents make the forward-mode program slow to compile on
+a CPU).
 """
 from __future__ import annotations
 

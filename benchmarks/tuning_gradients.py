@@ -54,7 +54,7 @@ def main(argv=None):
 
         _, _, grad = jax.jit(tuner.value_and_grad(cost, "forward"))(u0)
         row = {"switch": sw, "cost": float(per_rollout(u0).mean())}
-        for var in ("lam", "k"):
+        for var in [v for v in ("lam", "k") if v in u0]:  # no k with tuning.tune_k = false
             ds = np.linspace(-a.width, a.width, a.points)
             cs = np.array([per_rollout({**u0, var: u0[var] + d}) for d in ds])  # (points, batch)
             fit = np.array([np.polyval(np.polyfit(ds, cs[:, j], 2), ds) for j in range(cs.shape[1])]).T
@@ -63,7 +63,7 @@ def main(argv=None):
         rows.append(row)
         print(f"{sw:8s} cost {row['cost']:.5e}  " + "  ".join(
             f"u_{v}: trend {row[v]['trend_slope']:+.3e} pathwise {row[v]['pathwise']:+.3e} ripple {row[v]['ripple']:.1e}"
-            for v in ("lam", "k")), flush=True)
+            for v in ("lam", "k") if v in row), flush=True)
     atomic_write_json(Path(a.out), {"config": a.config, "horizon": a.horizon, "points": a.points,
                                     "width": a.width, "rows": rows, "device": jax.devices()[0].device_kind})
     return 0

@@ -11,8 +11,9 @@ cost (None: never), the criterion of the gradient tuner's issue.
     python benchmarks/tuning_seeds.py --seeds 2,3,4,5 \\
         --out benchmarks/results/tuning/case1_seeds_gradient_cma_cpu2_YYYYMMDD.json
 
-Resumable: seeds already in `--out` are skipped; the file is rewritten atomically after
-each seed.
+`--set SECTION.KEY=VALUE` (repeatable) changes the table for every seed, e.g.
+`--set tuning.tune_k=false`. Resumable: seeds already in `--out` are skipped (with the same
+overrides only); the file is rewritten atomically after each seed.
 """
 from __future__ import annotations
 
@@ -69,6 +70,9 @@ def main(argv=None):
         "device": str(jax.devices()[0].device_kind), "host": platform.node(),
         "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
         "overrides": overrides, "curve_fields": list(loop.CURVE_FIELDS), "runs": []}
+    if res.get("overrides", {}) != overrides:
+        raise SystemExit(f"{out} holds a study with overrides {res.get('overrides', {})}, not {overrides}: "
+                         "give another --out")
     done = {r["seed"] for r in res["runs"]}
     for sd in seeds:
         if sd in done:

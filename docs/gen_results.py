@@ -864,7 +864,7 @@ SEEDS_FILES = (("tuning/case1_seeds_gradient_cma_cpu2_20261223.json", "## The si
                ("tuning/case1_seeds_fixed_k_gradient_cma_cpu2_20261223.json",
                 "## The comparison over seeds with k held (five variables)", None,
                 "the shipped Case 1 table with `tuning.tune_k = false` (k held at the configured 5, so μ, λ, ω, T_c "
-                "and Γ, 5 variables; seed 1 is the table's own seed)"))
+                "and Γ, 5 variables; seed 1 is the table's own seed), run"))
 
 SWEEPS = (("sweep/case1_sweep_n10000_{}_cpu2_20261217", "Case 1 at its full horizon: the shipped `[sweep]` table",
            "configs/case1_regulation.toml"),)

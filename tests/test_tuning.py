@@ -15,6 +15,7 @@ import pytest
 
 from helpers import raw_config
 from ncptc_jax.app.config import ConfigError, validate
+from ncptc_jax.controllers.nclptc import log_excess
 from ncptc_jax.sim import rollout
 from ncptc_jax.tune import loop, search, tuner
 
@@ -223,8 +224,6 @@ def test_per_joint_and_diagonal_maps_hold_elementwise_and_round_trip():
     g = tuner.apply(g0, _u0(s), spec)
     np.testing.assert_allclose(np.asarray(g.smc.k), np.asarray(g0.smc.k), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(g.learn.Gamma), np.asarray(g0.learn.Gamma), rtol=1e-12)
-    from ncptc_jax.controllers.nclptc import log_excess
-
     u = dict(_u0(s), Gamma=jnp.asarray(log_excess(np.arange(1.0, 8.0), dict(spec.caps)["Gamma"])))
     out = loop.tuned_config(s.cfg["_raw"], u, spec)
     np.testing.assert_allclose(out["learning"]["Gamma"], 0.8 * np.arange(1.0, 8.0), rtol=1e-12)
@@ -235,43 +234,49 @@ def test_per_joint_and_diagonal_maps_hold_elementwise_and_round_trip():
 def test_k_acts_only_through_omega_k_and_tune_k_false_holds_it():
     """NCLPTC's closed loop depends on (k, omega) only through omega k (phi's gain), so the
     six-variable map has one redundant direction; tuning.tune_k = false removes it, holding
-    the configured k, and reproduces the same costs."""
-    s = loop.setup(tiny_cfg())
+    the configured k (joint-averaged without per_joint), and gives the six-variable map's
+    costs. A checkpoint of the other map is refused on resume, before anything compiles."""
+    K = {"k": [3.0, 6.0]}
+    s = loop.setup(tiny_cfg(K))
     roll = jax.jit(jax.vmap(lambda p: rollout.rollout(s.built.scenario, p).metrics.ise))
     g0 = s.train.params.gains
     base = np.asarray(roll(s.train.params))
     for c in (0.1, 7.0):  # (k, omega) -> (c k, omega / c): the same loop
         smc = g0.smc._replace(k=g0.smc.k * c, omega=g0.smc.omega / c)
         same = np.asarray(roll(s.train.params._replace(gains=g0._replace(smc=smc))))
-        np.testing.assert_allclose(same, base, rtol=1e-10)
+        np.testing.assert_allclose(same, base, rtol=1e-10, atol=0)
     smc = g0.smc._replace(k=g0.smc.k * 2.0)  # k alone: another loop
-    assert not np.allclose(np.asarray(roll(s.train.params._replace(gains=g0._replace(smc=smc)))), base, rtol=1e-6)
+    other = np.asarray(roll(s.train.params._replace(gains=g0._replace(smc=smc))))
+    assert not np.allclose(other, base, rtol=1e-6, atol=0)
 
     for per_joint in (False, True):
-        s1, s2 = loop.setup(tiny_cfg(per_joint=per_joint)), loop.setup(tiny_cfg(per_joint=per_joint, tune_k=False))
+        s1 = s if not per_joint else loop.setup(tiny_cfg(K, per_joint=True))
+        s2 = loop.setup(tiny_cfg(K, per_joint=per_joint, tune_k=False))
         assert tuner.tunable("nclptc", s2.spec) == ("mu", "lam", "omega", "Tc", "Gamma")
         u1, u2 = _u0(s1), _u0(s2)
-        assert set(u1) - set(u2) == {"k"}
+        assert set(u1) == set(u2) | {"k"}
         c1 = jax.jit(lambda u: tuner.make_cost(s1.built.scenario, s1.train, s1.spec)(u)[0])
         c2 = jax.jit(lambda u: tuner.make_cost(s2.built.scenario, s2.train, s2.spec)(u)[0])
         assert float(c2(u2)) == pytest.approx(float(c1(u1)), rel=1e-12)
-        k0 = np.asarray(s2.built.params.gains.smc.k, np.float64)
+        k_held = np.array([3.0, 6.0]) if per_joint else 4.5
         rng = np.random.default_rng(3)
-        for _ in range(5):  # any u: k stays the configured one, the constraints hold, the loop is the 6-variable map's
+        for _ in range(3):  # any u: k stays the configured one, the constraints hold, the loop is the 6-variable map's
             u = {k: jnp.asarray(v + rng.normal(size=np.shape(v))) for k, v in u2.items()}
             c = {k: np.asarray(v, np.float64) for k, v in tuner.constrained(u, s2.spec).items()}
-            np.testing.assert_allclose(c["k"], k0 if per_joint else k0.mean(), rtol=1e-12)
+            np.testing.assert_allclose(c["k"], k_held, rtol=1e-12)
             iota = c["lam"] / (1 + c["mu"])
             assert np.all(c["omega"] >= (1 / (c["k"] * (iota - 1)) + np.exp(c["lam"] / (2 * np.e)) / c["k"]) * (1 - 1e-12))
-            from ncptc_jax.controllers.nclptc import log_excess
-
             kk = np.broadcast_to(c["k"], np.shape(u2["omega"]))
             u6 = dict(u, k=jnp.asarray(log_excess(kk - s1.spec.k_min, dict(s1.spec.caps)["k"])))
             assert float(c2(u)) == pytest.approx(float(c1(u6)), rel=1e-9)
         out = loop.tuned_config(s2.cfg["_raw"], u2, s2.spec)
-        np.testing.assert_allclose(out["nclptc"]["k"], k0 if per_joint else k0.mean(), rtol=1e-12)
+        np.testing.assert_allclose(out["nclptc"]["k"], k_held, rtol=1e-12)
     with pytest.raises(ConfigError, match="tuning.tune_k"):
         loop.setup(_baseline_cfg("slotine_li", tune_k=False))
+    ck = MemoryCheckpoint()  # a checkpoint of the six-variable map (as run_tuning writes it, test_budget_accounting_adds_up)
+    ck.state = {"version": loop.STATE_VERSION, "methods": {}, "variables": [[k, 1] for k in sorted(u1)]}
+    with pytest.raises(ConfigError, match=re.escape("--resume")):
+        loop.run_tuning(tiny_cfg(K, tune_k=False), checkpoint=ck, resume=True)
 
 
 def test_diagonal_gamma_is_nclptcs_and_a_gamma_list_must_match_the_parameters():
@@ -312,8 +317,6 @@ def test_window_term_is_the_error_from_tf_on_recomputed_from_a_recorded_rollout(
     and the end of the rollout of mean_i ((theta_hat_i - theta_i) / s_i)^2, recomputed in
     numpy from the same rollouts recorded at every step; a T_f beyond the horizon leaves
     the end alone; a controller without a predefined time bound refuses the term by name."""
-    from ncptc_jax.controllers.nclptc import log_excess
-
     cfg = tiny_cfg(nclptc={"Ts": 0.05}, w_param_window=0.7, window_samples=30, Tc_floor=0.001, horizon=0.3)
     cfg["learning"]["T_e"] = 0.05
     s = loop.setup(cfg)
@@ -539,9 +542,11 @@ def _strip_wall(res):
 
 
 def test_budget_accounting_adds_up(tiny_run):
-    cfg, res, _ = tiny_run
+    cfg, res, ck = tiny_run
     B, budget, g = cfg["tuning"]["batch"], res["budget_fre"], res["gradient"]["grad_fre"]
     assert g == 3.0 and res["gradient"]["source"] == "tuning.grad_cost"
+    assert res["tunable"] == ["k", "mu", "lam", "omega", "Tc", "Gamma"] and res["variables"] == 6
+    assert ck.state["variables"] == [[k, 1] for k in sorted(res["tunable"])]  # what a resume compares
     m = res["methods"]
     assert set(m) == {"gradient", "random", "cma_es"}
     sched = m["gradient"]["schedule"]

@@ -268,8 +268,9 @@ class PredefinedTimeTuning:
 
     k acts on the loop only through omega k (the gain of phi, laws/sliding.py), and the
     omega bound is omega k >= 1/(iota - 1) + e^{lam/2e}, free of k: (k, omega) -> (c k,
-    omega / c) is the same controller, so u_k is a redundant direction. With spec.k_fixed
-    (tuning.tune_k = false) u has no k and k is the configured value (static).
+    omega / c) is the same controller: u has one redundant direction (k E(u_omega) constant).
+    With spec.k_fixed (tuning.tune_k = false) u has no k and k is the configured value
+    (static; joint-averaged without per_joint, like every scalar gain of this map).
 
     The caps keep every gain finite and inside the config's ranges for any u. spec: the tuner's TuneSpec
     (k_min, mu_min, iota_margin_min, Tc_floor; per_joint: k, mu, lam, omega one per joint
@@ -277,6 +278,10 @@ class PredefinedTimeTuning:
     per estimated parameter (m,))."""
 
     names = ("k", "mu", "lam", "omega", "Tc", "Gamma")
+
+    def names_for(self, spec) -> tuple:
+        """The names of u under `spec`: without k where spec.k_fixed holds it."""
+        return tuple(n for n in self.names if not (n == "k" and spec.k_fixed))
 
     def excesses(self, gains, spec) -> dict:
         """The configured gains' excess over each floor (NumPy; joint-averaged without
@@ -298,7 +303,7 @@ class PredefinedTimeTuning:
     def init_u(self, gains, spec):
         ex = self.excesses(gains, spec)
         C = dict(spec.caps) if spec.caps else CAPS
-        keys = ("mu", "lam", "omega") if spec.k_fixed else ("k", "mu", "lam", "omega")
+        keys = [key for key in self.names_for(spec) if key in ("k", "mu", "lam", "omega")]
         out = {key: log_excess(ex[key], C[key]) for key in keys}
         out = {key: (v.tolist() if spec.per_joint else float(v)) for key, v in out.items()}
         out["Tc"] = float(log_excess(ex["Tc"], C["Tc"]))
@@ -312,7 +317,7 @@ class PredefinedTimeTuning:
         E = lambda key: capped_exp(u[key], C[key])
         if spec.k_fixed:
             kf = np.asarray(spec.k_fixed, np.float64)
-            k = jnp.asarray(kf if spec.per_joint else float(np.mean(kf)), u["Tc"].dtype)
+            k = jnp.asarray(kf if spec.per_joint else float(np.mean(kf)), jnp.result_type(u["Tc"]))
         else:
             k = spec.k_min + E("k")
         mu = spec.mu_min + E("mu")

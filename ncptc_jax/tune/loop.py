@@ -384,7 +384,13 @@ def run_tuning(cfg, *, checkpoint: Checkpoint | None = None, resume: bool = Fals
     saved = checkpoint.load() if (resume and checkpoint is not None) else None
     if saved is not None and saved.get("version") != STATE_VERSION:
         saved = None
+    variables = [[k, int(np.size(u0[k]))] for k in sorted(u0)]  # the decision variables and their sizes
+    if saved is not None and saved.get("variables", variables) != variables:
+        raise config.ConfigError("--resume", f"the checkpoint tunes {saved['variables']}, this config {variables} "
+                                 "(tuning.per_joint, tuning.gamma or tuning.tune_k differ): resume with the config "
+                                 "the run started with, or start afresh")
     state = saved or {"version": STATE_VERSION, "methods": {}}
+    state["variables"] = variables
     # with grad_mode = 'auto' a resumed run keeps the gradient mode its calibration chose
     stored = state.get("calibration", {}).get("mode")
     mode = stored if tc["grad_mode"] == "auto" else tc["grad_mode"]

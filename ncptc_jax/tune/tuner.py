@@ -104,8 +104,8 @@ def tuning_map(name: str):
 def tunable(name: str, spec: TuneSpec | None = None) -> tuple:
     """The names of u for controller `name` (with `spec`: NCLPTC without k where
     spec.k_fixed holds it)."""
-    names = tuple(tuning_map(name).names)
-    return tuple(n for n in names if not (n == "k" and spec is not None and spec.k_fixed))
+    tmap = tuning_map(name)
+    return tuple(tmap.names_for(spec)) if spec is not None and hasattr(tmap, "names_for") else tuple(tmap.names)
 
 
 def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
