@@ -22,6 +22,7 @@ import json
 import platform
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 
 import jax
@@ -61,7 +62,6 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="a config override (VALUE in TOML: true, 0.2, [0.5, 0.1], \"x\"); repeatable")
     a = ap.parse_args(argv)
-    import tomllib
     overrides = {k: tomllib.loads(f"v = {v}")["v"] for k, v in (x.split("=", 1) for x in a.set)}
     seeds = [int(s) for s in a.seeds.split(",")]
     out = Path(a.out)

@@ -161,7 +161,7 @@ COMMON: dict[str, dict[str, tuple]] = {
         "sigma": ("float", 0.7, POS),
         "blackbox_chunk": ("int", 1, _rng(1, 1 << 16)), "per_joint": ("bool", False, None),
         # NCLPTC: false holds the configured k and tunes omega alone (k acts only through omega k,
-        # so (k, omega) has one redundant direction; docs/tuning.md)
+        # so (k, omega) has one redundant dimension; docs/tuning.md)
         "tune_k": ("bool", True, None),
         # the training and held-out batches split over every local device: 'auto' where
         # more than one device divides both batch sizes (tune/loop.py: shard_devices)

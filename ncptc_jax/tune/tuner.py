@@ -71,8 +71,8 @@ class TuneSpec(NamedTuple):
     per_joint: bool = False   # NCLPTC: k, mu, lam, omega one per joint (else one shared scalar each)
     gamma: str = "scalar"     # NCLPTC: 'scalar' one Gamma multiplier, 'diagonal' one per parameter
     caps: tuple = ()          # NCLPTC: ((name, cap of its excess), ...); () = nclptc.CAPS
-    # NCLPTC: the configured k held fixed (one number, or one per joint with per_joint) instead
-    # of tuned; () tunes k. k enters the law only through omega k (nclptc.PredefinedTimeTuning)
+    # NCLPTC: the configured k, one per joint, held fixed instead of tuned (the scalar map uses
+    # their mean); () tunes k. k enters the law only through omega k (nclptc.PredefinedTimeTuning)
     k_fixed: tuple = ()
 
 
