@@ -118,6 +118,10 @@ class MultiplierTuning:
     def __init__(self, names: tuple[str, ...]):
         self.names = tuple(names)
 
+    def names_for(self, spec) -> tuple:
+        """The names of u under `spec`: every named gain (a baseline holds none fixed)."""
+        return self.names
+
     def init_u(self, gains, spec) -> dict:
         return {k: 0.0 for k in self.names}
 

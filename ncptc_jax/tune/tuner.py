@@ -105,7 +105,7 @@ def tunable(name: str, spec: TuneSpec | None = None) -> tuple:
     """The names of u for controller `name` (with `spec`: NCLPTC without k where
     spec.k_fixed holds it)."""
     tmap = tuning_map(name)
-    return tuple(tmap.names_for(spec)) if spec is not None and hasattr(tmap, "names_for") else tuple(tmap.names)
+    return tuple(tmap.names if spec is None else tmap.names_for(spec))
 
 
 def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
@@ -215,20 +215,16 @@ def make_cost(scn, batch: Batch, spec: TuneSpec, name: str = "nclptc", checkpoin
     The rollouts are vmapped over the batch; checkpoint: the rollout's nested-scan depth
     (memory of reverse mode only; values unchanged). With spec.w_param_window the window
     term reads the recorded theta_hat (scn.record_every sets its samples; loop.setup
-    records tuning.window_samples of them) from T_f = spec.window_from + T_c(u) on."""
+    records tuning.window_samples of them) from T_f = spec.window_from + T_c on, the T_c
+    each rollout ran with."""
     roll = jax.vmap(lambda p: rollout.rollout(scn, p, checkpoint=checkpoint))
 
     def cost(u):
         gains = jax.vmap(lambda g: apply(g, u, spec, name))(batch.params.gains)
         tr = roll(batch.params._replace(gains=gains))
-        if spec.w_param_window:
-            Tf = spec.window_from + constrained(u, spec, name)["Tc"]
-            one = lambda m, th, t, s, rec, tt: cost_terms(m, th, t, s, spec, (rec, tt, Tf))
-            terms = jax.vmap(one)(tr.metrics, tr.theta_hat_final, batch.theta, batch.theta_scale,
-                                  tr.record.theta_hat, tr.record.t)
-        else:
-            terms = jax.vmap(lambda m, th, t, s: cost_terms(m, th, t, s, spec))(tr.metrics, tr.theta_hat_final,
-                                                                              batch.theta, batch.theta_scale)
+        window = (tr.record.theta_hat, tr.record.t, spec.window_from + gains.Tc) if spec.w_param_window else None
+        terms = jax.vmap(lambda m, th, t, s, w: cost_terms(m, th, t, s, spec, w))(
+            tr.metrics, tr.theta_hat_final, batch.theta, batch.theta_scale, window)
         return jnp.mean(rollout_cost(terms)), (terms, tr.metrics)
 
     return cost
