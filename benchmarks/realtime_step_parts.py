@@ -2,7 +2,10 @@
 in interleaved rounds (so that the host's drift falls on every variant alike), the
 latency of
   * `RealTimeController.update` (what `ncptc realtime` times: the call, the numpy input
-    and output, the guard's bookkeeping in Python),
+    and output, the guard's bookkeeping in Python), and the same without its measurement
+    check (a copy of the controller with its own state whose input is written unchecked,
+    as before the check existed), with the input's loading alone, checked and unchecked:
+    the check's cost as the ratio of the p50s, per round, median over the rounds,
   * the compiled step called directly with the numpy input and its output read back,
   * the same with a device-resident input and no read-back,
   * a trivial compiled call of the same form (`realtime.host_probe`'s),
@@ -20,8 +23,10 @@ usage: XLA_FLAGS="--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
        [--set learning.refresh=block learning.monitor=false] [--rounds 6] [--out FILE.json]
 """
 import argparse
+import copy
 import gc
 import time
+import types
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +34,7 @@ import numpy as np
 
 from ncptc_jax.app import config
 from ncptc_jax.app.io import atomic_write_json
-from ncptc_jax.realtime import RealTimeController
+from ncptc_jax.realtime import LatencyStats, RealTimeController
 
 
 def _value(v):
@@ -57,6 +62,37 @@ def _step_fns(rt, label):
             f"{label}: compiled step, device input, no read-back": step_device}
 
 
+def _unchecked_load(self, t, q, qd):
+    """RealTimeController._load_input without the measurement check: t, q, qd written into
+    the input vector as they come (a scalar q broadcast to every joint)."""
+    self._inp[0] = t
+    self._in_q[:] = q
+    self._in_qd[:] = qd
+
+
+def _check_fns(rt, label):
+    """update with and without the measurement check, and the input's loading alone."""
+    q0, qd0 = np.asarray(rt.built.params.q0), np.asarray(rt.built.params.qd0)
+    raw = copy.copy(rt)  # the compiled step shared, its own state, input vector and account
+    raw.latency = LatencyStats(rt.latency.deadline_s, rt.latency.window)
+    raw._warm_lat = LatencyStats(rt.latency.deadline_s, rt.latency.window)
+    raw.activate(q0, qd0)
+    raw._load_input = types.MethodType(_unchecked_load, raw)
+    checked_load, raw_load = rt._load_input, raw._load_input
+
+    def update_raw(k):
+        raw.update(k * raw.dt, q0, qd0)
+
+    def load_checked(k):
+        checked_load(k * rt.dt, q0, qd0)
+
+    def load_raw(k):
+        raw_load(k * rt.dt, q0, qd0)
+
+    return {f"{label}: update, no measurement check": update_raw,
+            f"{label}: input loading, checked": load_checked, f"{label}: input loading, unchecked": load_raw}
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("config")
@@ -76,6 +112,7 @@ def main():
         rts["with --set"] = RealTimeController(config.load(a.config, overrides=over)).configure()
     for label, rt in rts.items():
         fns.update(_step_fns(rt, label))
+        fns.update(_check_fns(rt, label))
     for name in filter(None, a.controllers.split(",")):
         rts[name] = RealTimeController(cfg, name).configure()
         fns[f"{name}: compiled step, device input, no read-back"] = _step_fns(rts[name], name)[
@@ -103,14 +140,14 @@ def main():
 
     fns.update({"trivial compiled call": trivial, "compiled chain of 200 small operations": chain200})
     # the excitation block's last step (its lax.cond branch: ring sums, the lambda_min
-    # monitor): every block_steps-th call of each of a config's three step forms, since
-    # they advance one state by a multiple of block_steps per round (activate resets it)
+    # monitor): every block_steps-th call of each of a config's four step forms, since
+    # they advance their state by a multiple of block_steps per round (activate resets it)
     bsteps = {}
     for label, rt in rts.items():
         bs = getattr(rt.ctrl, "block_steps", None)
         if bs and a.calls % bs == 0 and label in ("config", "with --set"):
             for name in fns:
-                if name.startswith(f"{label}: "):
+                if name.startswith(f"{label}: ") and "input loading" not in name:
                     bsteps[name] = bs
     per_round = {k: [] for k in fns}
     block_end = {k: [] for k in bsteps}
@@ -139,6 +176,25 @@ def main():
         print(f"{name:60s} p50 {rows[name]['p50_us_median']:7.1f} us  p99 {rows[name]['p99_us_median']:7.1f} us"
               f"   (p50 per round {' '.join('%.0f' % x for x in arr[:, 0])})"
               + (f"  block end p50 {rows[name]['block_end_p50_us_median']:.0f} us" if name in block_end else ""))
+    check = {}  # the measurement check's cost: per round checked / unchecked p50, median over rounds
+    for label in [lb for lb in rts if f"{lb}: update, no measurement check" in per_round]:
+        c = {}
+        for what, (on, off) in (("update", (f"{label}: update", f"{label}: update, no measurement check")),
+                                ("input_loading", (f"{label}: input loading, checked",
+                                                   f"{label}: input loading, unchecked"))):
+            a_on, a_off = np.asarray(per_round[on]), np.asarray(per_round[off])
+            c[what] = {"p50_us_median_checked": float(np.median(a_on[:, 0])),
+                       "p50_us_median_unchecked": float(np.median(a_off[:, 0])),
+                       "p50_ratio_median": float(np.median(a_on[:, 0] / a_off[:, 0])),
+                       "p99_ratio_median": float(np.median(a_on[:, 1] / a_off[:, 1])),
+                       "p50_ratio_rounds": (a_on[:, 0] / a_off[:, 0]).round(3).tolist()}
+        c["check_us"] = c["input_loading"]["p50_us_median_checked"] - c["input_loading"]["p50_us_median_unchecked"]
+        check[label] = c
+        u, ld = c["update"], c["input_loading"]
+        print(f"{label}: measurement check: update p50 {u['p50_us_median_checked']:.1f} us checked vs "
+              f"{u['p50_us_median_unchecked']:.1f} us unchecked, ratio {u['p50_ratio_median']:.3f} (p99 ratio "
+              f"{u['p99_ratio_median']:.3f}); input loading alone {ld['p50_us_median_checked']:.2f} vs "
+              f"{ld['p50_us_median_unchecked']:.2f} us (the check: {c['check_us']:.2f} us a call)")
     ops = {}
     for label, rt in rts.items():
         txt = rt._step.as_text()
@@ -148,7 +204,7 @@ def main():
         print(f"{label}: compiled step, {ops[label]['entry_fusions']} fusions and {ops[label]['entry_dots']} dots "
               "at top level")
     res = {"config": a.config, "overrides": over, "rounds": a.rounds, "calls": a.calls, "ops": ops,
-           "device": jax.devices()[0].device_kind, "rows": rows}
+           "device": jax.devices()[0].device_kind, "rows": rows, "measurement_check": check}
     if a.out:
         atomic_write_json(a.out, res)
 

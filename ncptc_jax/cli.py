@@ -1,4 +1,4 @@
-"""Command line: `ncptc run | compare | validate | realtime | tune | excite | init | sweep | bench`.
+"""Command line: `ncptc run | compare | validate | realtime | tune | excite | init | sweep | certify | bench`.
 
 Config errors print one line `config error: FIELD: message` and exit with code 2 before
 anything is compiled (an unknown --controller / --controllers name included); config
@@ -69,7 +69,16 @@ def cmd_run(args):
         from ncptc_jax.app.config import ConfigError
 
         raise ConfigError("--row", "needs --from-sweep DIR (the sweep whose rollout to rerun)")
-    cfg = _load(args.config)
+    if args.config is not None:
+        cfg = _load(args.config)
+    elif args.from_sweep is not None:  # the sweep folder records its config
+        from ncptc_jax.app.sweep import sweep_config
+
+        cfg = sweep_config(args.from_sweep)
+    else:
+        from ncptc_jax.app.config import ConfigError
+
+        raise ConfigError("CONFIG", "required (or --from-sweep DIR, whose sweep.json records the config)")
     _nominal_line(cfg)
     from ncptc_jax.app import api
     from ncptc_jax.app.figures import run_figures
@@ -82,7 +91,7 @@ def cmd_run(args):
         from ncptc_jax.app.sweep import replay
 
         args.row = 0 if args.row is None else args.row
-        b, traj, wall = replay(cfg, name, args.from_sweep, args.row)
+        b, traj, wall = replay(cfg if args.config is not None else None, name, args.from_sweep, args.row)
     else:
         b, traj, wall = api.simulate(cfg, name)
     met = api.run_metrics(cfg, b, traj)
@@ -218,12 +227,12 @@ def cmd_realtime(args):
            "cpus": os.cpu_count(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "spin_us": args.spin_us, "warm_us": args.warm_us,
            "host_settings": {**dataclasses.asdict(hs), "applied": applied},
            "late_start_p99_us": float(np.percentile(rec["late_us"], 99)) if not args.unpaced else None,
-           **(realtime.response_stats(rec["late_us"], rt.latencies_us(), rt.dt) if not args.unpaced else {}),
+           **(realtime.response_stats(rec["late_us"], rec["latency_us"], rt.dt) if not args.unpaced else {}),
            "host_probe": probe}
     met, _ = realtime.loop_metrics(rt, rec)
     met.update(controller=name, warnings=warnings, plant="mujoco C mj_step (realtime loop)")
-    atomic_savez(out / "trajectory.npz", **{k: v for k, v in rec.items()}, latency_us=rt.latencies_us())
-    latency_figure(rt.latencies_us(), rt.dt * 1e6, out / "figures" / "latency.png",
+    atomic_savez(out / "trajectory.npz", **{k: v for k, v in rec.items()})  # rec's latency_us: every period's
+    latency_figure(rec["latency_us"], rt.dt * 1e6, out / "figures" / "latency.png",
                    title=f"{name}, {cfg['_path']}, {'paced' if not args.unpaced else 'unpaced'}")
     atomic_write_json(out / "latency.json", lat)
     atomic_write_json(out / "metrics.json", met)  # written last
@@ -281,13 +290,22 @@ def cmd_tune(args):
     finally:
         cb.close()
     write_tuning(out, res, title=f"{res['controller']}, {cfg['_path']}")
+    _print_tuning(res, out)
+    return 0
+
+
+def _print_tuning(res, out):
+    """cmd_tune's summary of a tune's result on stdout; a cost that is None (a candidate
+    that diverged on that batch) is printed as '-'."""
+    def g(x):
+        return "-" if x is None else f"{x:.4g}"
+
     h0 = res["initial"]["heldout"]["cost"]
     for m, r in res["methods"].items():
-        print(f"  {m:9s} held-out {h0:.4g} -> {r['heldout']['cost']:.4g} (train {r['train_cost']:.4g}; "
+        print(f"  {m:9s} held-out {g(h0)} -> {g(r['heldout']['cost'])} (train {g(r['train_cost'])}; "
               f"{r['spent']:.0f} FRE, {r['wall_s']:.0f} s; violations {r['heldout']['ppb_violations']})")
-    print(f"tuned.toml: {res['selected_method']} (held-out {res['selected']['heldout']['cost']:.4g}) "
+    print(f"tuned.toml: {res['selected_method']} (held-out {g(res['selected']['heldout']['cost'])}) "
           f"-> {out}/tuning.json")
-    return 0
 
 
 def _positive_int(flag, value):
@@ -333,6 +351,45 @@ def cmd_sweep(args):
               f"P(violation) <= {s['violation_probability_upper_95']:.3g} (95 % one-sided Clopper-Pearson)")
     if doc:
         print(f"-> {args.out}/summary.json ({doc['rows']} rows in {args.out}/rollouts*.parquet, {doc['wall_s']:.0f} s)")
+    return 0
+
+
+def cmd_certify(args):
+    """N fresh rollouts of the config's [sweep] distributions and a certificate.json stating
+    the bound they give (tune/certify.py; docs/certify.md)."""
+    import os
+
+    from ncptc_jax.app.config import ConfigError
+
+    if args.controller is not None:
+        _check_controllers([args.controller])
+    for flag in ("n", "chunk", "host_devices"):
+        _positive_int("--" + flag.replace("_", "-"), getattr(args, flag))
+    if args.seed is not None and not 0 <= args.seed < 2**31:
+        raise ConfigError("--seed", f"{args.seed!r}: must be in [0, 2^31)")
+    if not 0 <= args.recheck <= 1_000_000:
+        raise ConfigError("--recheck", f"{args.recheck!r}: must be an integer in [0, 1e6]")
+    cfg = _load(args.config)
+    ref = _load(args.reference) if args.reference else None
+    from ncptc_jax.tune.certify import check_seed
+
+    check_seed(cfg, cfg["sweep"]["seed"] if args.seed is None else args.seed)  # before anything compiles
+    _warn(cfg, [args.controller or cfg["controller"]["name"]])
+    if args.host_devices and "XLA_FLAGS" not in os.environ:  # read when the CPU client starts
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={args.host_devices}"
+    from ncptc_jax.tune.certify import certify
+
+    cert = certify(cfg, Path(args.out), n=args.n, seed=args.seed, chunk=args.chunk, controller=args.controller,
+                   resume=args.resume, reference=ref, recheck=args.recheck, progress=not args.no_progress)
+    if cert:
+        print(cert["statement"])
+        if cert.get("tracking_ratio") is not None:
+            print(f"tracking_ratio {cert['tracking_ratio']:.3f} (nominal held-out tracking cost over "
+                  f"{cert['tracking']['reference']}'s)")
+        pr = cert.get("precision")
+        if pr and pr["rows"]:
+            print(f"float64 re-run of {pr['rows']} rows (violating and smallest margin): {pr['changed']} change status")
+        print(f"-> {args.out}/certificate.json")
     return 0
 
 
@@ -382,7 +439,7 @@ def main(argv=None):
                              "(default: $NCPTC_COMPILE_CACHE; unset: off)")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("run", parents=[common], help="run one controller on a case")
-    p.add_argument("config")
+    p.add_argument("config", nargs="?", default=None, help="a config (optional with --from-sweep: the sweep's own)")
     p.add_argument("--out", default="out/run")
     p.add_argument("--controller", default=None)
     p.add_argument("--no-figures", action="store_true")
@@ -471,6 +528,26 @@ def main(argv=None):
     p.add_argument("--distributed", default="off", choices=["off", "auto"],
                    help="auto: jax.distributed.initialize() with what it detects (SLURM, Open MPI, ...)")
     p.set_defaults(fn=cmd_sweep)
+    p = sub.add_parser("certify", parents=[common], help="a confidence bound on P(violation) over the config's [sweep] "
+                                                         "distributions from N fresh rollouts (docs/certify.md)")
+    p.add_argument("config")
+    p.add_argument("--n", type=int, default=None, help="rollouts (default sweep.n)")
+    p.add_argument("--out", default="out/certify")
+    p.add_argument("--seed", type=int, default=None,
+                   help="the rollouts' seed (default sweep.seed); refused where it is the seed a tune over the same "
+                        "distributions drew its rows from (tuning.seed with tuning.distribution = 'sweep')")
+    p.add_argument("--chunk", type=int, default=None, help="rollouts per compiled call (default sweep.chunk)")
+    p.add_argument("--controller", default=None, help="default controller.name")
+    p.add_argument("--reference", default=None, metavar="CONFIG",
+                   help="a config whose gains and [tuning] table give the certificate's tracking_ratio (e.g. the "
+                        "tracking-only tune's)")
+    p.add_argument("--recheck", type=int, default=256,
+                   help="re-run up to this many violating and smallest-margin rows in float64 (0: none)")
+    p.add_argument("--resume", action="store_true", help="continue the certificate in --out")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--host-devices", type=int, default=None,
+                   help="CPU: split the host into this many JAX devices (XLA_FLAGS, when not set already)")
+    p.set_defaults(fn=cmd_certify)
     p = sub.add_parser("bench", parents=[common], help="throughput benchmarks")
     p.add_argument("--out", default="out/bench")
     p.add_argument("--quick", action="store_true")

@@ -439,3 +439,170 @@ def test_split_ring_and_packed_state_give_the_stacked_layouts_numbers_bit_for_bi
     for x, y in zip(jax.tree_util.tree_leaves(s_a), jax.tree_util.tree_leaves(s_b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert float(jnp.max(jnp.abs(s_a.exc.Theta_bar))) > 0  # the window did fill
+
+
+# ---------------------------------------------------------------- fixed-memory account, checked input
+
+
+def test_latency_stats_equal_numpy_over_the_window_and_totals_over_the_run():
+    """LatencyStats fed known latencies: p50 / p99 / p99.9 / max / misses / mean of the
+    window are numpy's over the last `window` values (all while fewer), the totals are over
+    every value, window_us and trace_us give the last values in time order; the buffers'
+    size never changes."""
+    window, trace, dl = 1000, 300, 1e-3
+    acc = realtime.LatencyStats(dl, window=window, trace=trace)
+    nbytes, buf = acc.nbytes, acc._ring.buf
+    assert nbytes == 8 * (window + trace) and acc.summary() == {"count": 0}
+    rng = np.random.default_rng(3)
+    lat = rng.lognormal(np.log(4e-4), 0.6, 2 * window + 537)  # about 6 % over the deadline
+    fed = 0
+    for upto in (1, 17, window - 1, window, window + 1, len(lat)):
+        for s in lat[fed:upto]:
+            acc.record(float(s))
+        fed = upto
+        w = lat[max(0, upto - window):upto]
+        got = acc.summary()
+        np.testing.assert_allclose([got["p50_us"], got["p99_us"], got["p999_us"]],
+                                   np.percentile(w, [50, 99, 99.9]) * 1e6, rtol=1e-12)
+        assert got["window_max_us"] == pytest.approx(w.max() * 1e6, rel=1e-15)
+        assert got["window_mean_us"] == pytest.approx(w.mean() * 1e6, rel=1e-12)
+        assert got["window_misses"] == int(np.sum(w > dl)) and got["window_count"] == w.size
+        assert got["count"] == upto and got["misses"] == int(np.sum(lat[:upto] > dl))
+        assert got["max_us"] == pytest.approx(lat[:upto].max() * 1e6, rel=1e-15)
+        assert got["mean_us"] == pytest.approx(lat[:upto].mean() * 1e6, rel=1e-12)
+        np.testing.assert_allclose(acc.window_us(), w * 1e6, rtol=1e-15)
+        np.testing.assert_allclose(acc.trace_us(), lat[max(0, upto - trace):upto] * 1e6, rtol=1e-15)
+    assert got["misses"] > 0 and got["window_misses"] < got["misses"]  # the two kinds differ here
+    assert acc.nbytes == nbytes and acc._ring.buf is buf
+    acc.reset()
+    assert acc.summary() == {"count": 0} and acc.window_us().size == 0 and acc._ring.buf is buf
+    assert realtime.LatencyStats(dl, window=4).trace_us() is None  # the trace is off by default
+    for bad in (dict(window=0), dict(trace=-1)):
+        with pytest.raises(ValueError):
+            realtime.LatencyStats(dl, **bad)
+
+
+def test_update_memory_does_not_grow_with_the_number_of_updates(case1_rt):
+    """The deadline account is preallocated: after N and after 11 N updates the account's
+    buffers are the same arrays, and the Python heap traced by tracemalloc is the same
+    within a few KiB (a list append per update would add about 32 bytes an update: 64 KiB
+    here); the controller's account agrees with run_loop's per-period record."""
+    import tracemalloc
+
+    _, rt = case1_rt
+    q0, qd0 = np.asarray(rt.built.params.q0), np.asarray(rt.built.params.qd0)
+    rt.activate(q0, qd0)
+    bufs, nbytes = (rt.latency._ring.buf, rt._warm_lat._ring.buf), rt.latency.nbytes
+    dt, n0 = rt.dt, 200
+    for k in range(n0):
+        rt.update(k * dt, q0, qd0)
+    tracemalloc.start()
+    try:
+        for k in range(n0, 2 * n0):
+            rt.update(k * dt, q0, qd0)
+        a = tracemalloc.get_traced_memory()[0]
+        for k in range(2 * n0, 12 * n0):
+            rt.update(k * dt, q0, qd0)
+        b = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert b - a < 8 * 1024, f"the heap grew by {b - a} bytes over {10 * n0} updates"
+    assert (rt.latency._ring.buf, rt._warm_lat._ring.buf) == bufs and rt.latency.nbytes == nbytes
+    st = rt.stats()
+    assert st["steps"] == st["window_steps"] == 12 * n0 and st["window"] == 2 ** 16 and st["trace"] == 0
+    assert st["p50_us"] == pytest.approx(np.percentile(rt.latencies_us(), 50), rel=1e-12)
+    rec = realtime.run_loop(rt, 0.05, paced=False)
+    np.testing.assert_array_equal(rec["latency_us"], rt.latencies_us())  # every period's, in order
+    assert rt.trace_us() is None
+
+
+def test_a_window_shorter_than_the_run_keeps_the_last_updates(case1_rt, monkeypatch):
+    """With a window of 64 updates, after 200: the totals count all 200, latencies_us holds
+    the last 64 update times in order (each update's last_latency_s), the trace its last 32."""
+    _, rt = case1_rt
+    q0, qd0 = np.asarray(rt.built.params.q0), np.asarray(rt.built.params.qd0)
+    monkeypatch.setattr(rt, "latency", realtime.LatencyStats(rt.dt, window=64, trace=32))
+    rt.activate(q0, qd0)
+    seen = np.zeros(200)
+    for k in range(200):
+        rt.update(k * rt.dt, q0, qd0)
+        seen[k] = rt.last_latency_s * 1e6
+    st = rt.stats()
+    assert st["steps"] == 200 and st["window_steps"] == 64 and st["window"] == 64 and st["trace"] == 32
+    np.testing.assert_array_equal(rt.latencies_us(), seen[-64:])
+    np.testing.assert_array_equal(rt.trace_us(), seen[-32:])
+    assert st["max_us"] == seen.max() and st["window_max_us"] == seen[-64:].max()
+    assert st["mean_us"] == pytest.approx(seen.mean(), rel=1e-9)
+    rt.deactivate()
+
+
+def _malformed(q0):
+    """Measurements update must refuse for one of q, qd, each with what last_bad names."""
+    n = q0.size
+    return [(0.1, "shape"), (np.float64(0.1), "shape"), (np.zeros(1), "shape"), (np.zeros(n + 1), "shape"),
+            (q0.reshape(n, 1), "shape"), (q0.reshape(1, n), "shape"), ([0.1], "shape"), (None, "shape"),
+            ("ab", "shape"), (np.array(["a", "b"]), "dtype"), (np.array([0.1, None], dtype=object), "dtype"),
+            (q0.astype(complex), "dtype"), (np.array([True, False]), "dtype"),
+            (np.where(np.arange(n) == 0, np.nan, q0), "not finite"), (np.where(np.arange(n) == n - 1, np.inf, q0),
+                                                                     "not finite"),
+            (np.full(n, -np.inf), "not finite")]
+
+
+def test_malformed_measurements_are_bad_steps_never_broadcast(case1_rt, monkeypatch):
+    """A scalar, a wrong length, (n, 1), NaN, inf, a string or object array, ... as q or qd,
+    and a t that is not one real number: no exception, the last good torque held and the
+    state kept (the safety path of a non-finite step); a good measurement after them gives
+    the torque of a run that never saw them, bit for bit; max_bad_steps of them in a row
+    fault the controller (zero torque until activate)."""
+    _, rt = case1_rt
+    q0, qd0 = np.asarray(rt.built.params.q0), np.asarray(rt.built.params.qd0)
+    dt = rt.dt
+    bad = [(("q", m, why) if i % 3 else ("qd", m, why)) for i, (m, why) in enumerate(_malformed(q0))]
+    bad += [("t", np.nan, "not finite"), ("t", np.array([0.1, 0.2]), "t: not one real number"),
+            ("t", "0.1", "t: not one real number"), ("t", 1j, "t: not one real number")]
+    monkeypatch.setattr(rt.safety, "max_bad_steps", len(bad) + 1)
+    q_good = lambda k: q0 + 0.02 * np.sin(3.0 * k * dt + np.arange(q0.size))  # noqa: E731
+
+    def good_start():
+        rt.activate(q0, qd0)
+        for k in range(5):
+            tau = rt.update(k * dt, q_good(k), qd0)
+        return tau.copy()
+
+    held = good_start()
+    for i, (what, m, why) in enumerate(bad):
+        t, q, qd = (5 + i) * dt, q_good(5 + i), qd0
+        if what == "t":
+            t = m
+        elif what == "q":
+            q = m
+        else:
+            qd = m
+        tau = rt.update(t, q, qd)
+        np.testing.assert_array_equal(tau, held, err_msg=f"{what} = {m!r}")  # held, not a broadcast q's torque
+        assert rt.bad_steps == i + 1 and rt.fault is None
+        assert rt.last_bad is not None and why in rt.last_bad, (what, m, rt.last_bad)
+        if why != "not finite":
+            assert rt.last_bad.startswith(what), (what, m, rt.last_bad)
+    k_next = 5 + len(bad)
+    tau_after, th_after = rt.update(k_next * dt, q_good(k_next), qd0).copy(), rt.theta_hat.copy()
+    assert rt.bad_steps == 0 and rt.stats()["bad_steps_total"] == len(bad)
+    good_start()  # the same run without the bad measurements
+    np.testing.assert_array_equal(rt.update(k_next * dt, q_good(k_next), qd0), tau_after)
+    np.testing.assert_array_equal(rt.theta_hat, th_after)
+    # accepted forms: a list of floats, an integer array
+    assert np.all(np.isfinite(rt.update((k_next + 1) * dt, list(q_good(k_next + 1)), np.zeros(q0.size, int))))
+    assert rt.bad_steps == 0
+    # max_bad_steps in a row: the fault, zero torque until activate
+    monkeypatch.setattr(rt.safety, "max_bad_steps", 3)
+    for k in range(3):
+        assert rt.fault is None
+        rt.update((k_next + 2 + k) * dt, 0.1, qd0)
+    assert rt.fault is not None and "3 consecutive" in rt.fault and "q: shape ()" in rt.fault
+    np.testing.assert_array_equal(rt.update((k_next + 5) * dt, q0, qd0), 0.0)
+    for m, _ in _malformed(q0):  # activation is not a period: a bad measurement raises there
+        with pytest.raises(ValueError, match="activate: q"):
+            rt.activate(m, qd0)
+    rt.activate(q0, qd0)
+    assert rt.fault is None and rt.last_bad is None and np.all(np.isfinite(rt.update(0.0, q0, qd0)))
+    rt.deactivate()

@@ -323,3 +323,29 @@ def test_two_processes_give_the_same_table_as_one(tmp_path):
     doc = json.loads((two / "summary.json").read_text())
     assert doc["processes"] == 2 and doc["devices"] == 4 and doc["rows"] == 10
     assert (two / "figures" / "histograms.png").is_file()
+
+
+# ----------------------------------------------------------------------------- the table's columns
+def test_to_table_refuses_missing_and_unknown_columns_naming_each():
+    """A writer gives exactly the schema's columns (sweep_io.metric_columns, the one list
+    of names): a missing or misspelt metric is a ValueError naming it, never a null column;
+    None is an all-null column (a controller that does not learn has no parameter errors)."""
+    n, m = 2, 3
+    sch = sweep_io.schema(["payload"], n, m, ("a", "b", "c"))
+    assert sch.names == ["controller", "index", "payload", *sweep_io.metric_columns(n, m)]
+    assert set(sweep_io.param_columns(m)) <= set(sch.names)
+    full = {c: np.zeros(2) for c in sch.names}
+    full.update(controller=["x", "x"], index=np.arange(2), param_worst_name=None, diverged=np.zeros(2, bool))
+    t = sweep_io.to_table(full, sch)
+    assert t.num_rows == 2 and t.column("param_worst_name").null_count == 2 and t.schema == sch
+    missing = {k: v for k, v in full.items() if k not in ("rmse_1", "param_error_2")}
+    with pytest.raises(ValueError, match=r"missing columns \['rmse_1', 'param_error_2'\]") as exc:
+        sweep_io.to_table(missing, sch)
+    assert "unknown" not in str(exc.value)
+    misspelt = {("ppb_min_margn" if k == "ppb_min_margin" else k): v for k, v in full.items()}
+    misspelt["tau_peak_2"] = np.zeros(2)  # a joint the schema does not have
+    with pytest.raises(ValueError, match=r"missing columns \['ppb_min_margin'\]; unknown columns "
+                                         r"\['ppb_min_margn', 'tau_peak_2'\]"):
+        sweep_io.to_table(misspelt, sch)
+    with pytest.raises(ValueError, match="different lengths"):
+        sweep_io.to_table({**full, "payload": np.zeros(3)}, sch)

@@ -168,7 +168,8 @@ COMMON: dict[str, dict[str, tuple]] = {
         "shard": ("str", "auto", ("auto", "on", "off")),
         # NCLPTC's Gamma: 'scalar' one multiplier, 'diagonal' one per estimated parameter
         "gamma": ("str", "scalar", ("scalar", "diagonal")),
-        # the gains tuned.toml holds: "best", the lowest training cost of the methods run;
+        # the gains tuned.toml holds: "best", the lowest training cost of the methods run whose
+        # best candidate kept every held-out rollout finite (of all of them where none did);
         # "gradient", the gradient tuner's (docs/method.md §13)
         "select": ("str", "best", ("best", "gradient")),
         "tau_max": ("vec_n", INF, POS), "e0_spread": ("float", 0.5, _rng(0.0, 1.0)),
@@ -182,6 +183,20 @@ COMMON: dict[str, dict[str, tuple]] = {
         "w_param": ("float", 0.0, NONNEG), "w_param_window": ("float", 0.0, NONNEG),
         "window_samples": ("int", 50, _rng(1, 100_000)), "w_violation": ("float", 0.0, NONNEG),
         "seed": ("int", 1, _rng(0, 2**31 - 1)),
+        # the batches: "spread", initial errors x U(1 - e0_spread, 1) and payload x U(1 +- payload_spread);
+        # "sweep", rows of the config's [sweep] distributions (every input it samples, noise and
+        # disturbances included) drawn as `ncptc sweep --seed tuning.seed` draws them: training rows
+        # 0..batch-1, held-out rows batch..batch+heldout-1 (tune/loop.py: sweep_batches); a
+        # certificate refuses that seed (tune/certify.py)
+        "distribution": ("str", "spread", ("spread", "sweep")),
+        # the tail term: w_tail x the mean of the barrier over the tail_fraction of the batch
+        # with the smallest margins (a CVaR, tune/tuner.py: tail_terms), so the gradient sees the
+        # near-violations of the worst rollouts and not the batch mean alone
+        "w_tail": ("float", 0.0, NONNEG), "tail_fraction": ("float", 0.1, _rng(0.0, 1.0, True)),
+        # the margin below which the barrier and the tail term rise (a fraction of the bound's width)
+        "barrier_level": ("float", 0.05, _rng(0.0, 1.0, True)),
+        # NCLPTC: tune a multiplier of the robust term's gain nclptc.K_r (> 0 configured: the start)
+        "tune_K_r": ("bool", False, None),
     },
     "faults": {
         "d_amp": ("vec_n", 0.0, NONNEG), "d_freq": ("vec_n", 0.0, NONNEG), "d_phase": ("vec_n", 0.0, None),
@@ -376,8 +391,9 @@ def arm_dof(raw: dict) -> int:
 
 def load_model(field: str, model: str):
     """(MjModel, text, name) of a model source (models/arm.py: _model_from), with every
-    problem as a ConfigError naming `field`: a missing file, MuJoCo's compile error, or what
-    is out of scope (models/urdf.py: ModelError, whose message names the joint or link)."""
+    problem as a ConfigError naming `field`: a missing or unreadable file, MuJoCo's compile
+    error, or what is out of scope (models/urdf.py: ModelError, whose message names the
+    joint or link)."""
     from ncptc_jax.models.arm import _model_from
     from ncptc_jax.models.urdf import ModelError
 
@@ -385,10 +401,17 @@ def load_model(field: str, model: str):
         return _model_from(model)
     except FileNotFoundError as exc:
         raise ConfigError(field, str(exc)) from None
+    except OSError as exc:  # a folder, permissions, a name too long, ...
+        raise ConfigError(field, f"{_short(model)}: cannot be read ({exc.strerror or exc})") from None
     except ModelError as exc:
         raise ConfigError(field, str(exc)) from None
     except ValueError as exc:
         raise ConfigError(field, f"MuJoCo could not load it: {exc}") from None
+
+
+def _short(text: str, width: int = 80) -> str:
+    """repr of `text`, cut to about `width` characters (a model source may be a whole file)."""
+    return repr(text) if len(text) <= width else repr(text[:width]) + f"... ({len(text)} characters)"
 
 
 def validate(raw: dict) -> dict:
@@ -484,14 +507,11 @@ def _check_relations(c: dict) -> None:
         for key in ("amp", "phases"):
             if ref[key].shape != (n, K):
                 raise ConfigError(f"reference.{key}", f"must be {n} rows of {K} values (len(freq)); got shape {ref[key].shape}")
-    if c["controller"]["name"] is not None:
-        ctrl_needed = {c["controller"]["name"]} | set(c["controller"]["compare"] or [])
-    else:
-        ctrl_needed = set()
     allowed = SCHEMA["controller"]["name"][2]
     comp = c["controller"]["compare"]
     if not isinstance(comp, list) or not all(isinstance(x, str) and x in allowed for x in comp) or not comp:
-        raise ConfigError("controller.compare", f"must be a non-empty list drawn from {list(allowed)}")
+        raise ConfigError("controller.compare", f"{comp!r}: must be a non-empty list drawn from {list(allowed)}")
+    ctrl_needed = {c["controller"]["name"], *comp}
     entries = [registry.get(x, "controller.compare") for x in sorted(ctrl_needed)]
     if any(e.uses_learning for e in entries):
         if c["learning"]["Gamma"] is None:
@@ -680,13 +700,21 @@ def _merge(base: dict, over: dict) -> dict:
 
 def read_raw(path, _depth=0) -> dict:
     """Parse a TOML config; a top-level `base = "other.toml"` (relative to this file) is
-    read first and this file's tables are merged over it (fault configs use this)."""
+    read first and this file's tables are merged over it (fault configs use this). A file
+    (or base) that is missing, a folder, unreadable, not UTF-8 or not TOML is a ConfigError
+    naming `<file>`."""
     path = Path(path)
     try:
         with open(path, "rb") as fh:
             raw = tomllib.load(fh)
     except FileNotFoundError:
         raise ConfigError("<file>", f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ConfigError("<file>", f"{path}: a folder, not a config file") from None
+    except OSError as exc:  # permissions, a name too long, ...
+        raise ConfigError("<file>", f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError("<file>", f"{path}: not UTF-8 text (byte {exc.start}: {exc.reason})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError("<file>", f"{path}: not valid TOML ({exc})") from None
     _resolve_model_path(raw, path)

@@ -1,19 +1,26 @@
-"""Figures as PNG (matplotlib, Agg backend): the paper's Figs. 3-9 for one run or a comparison."""
+"""Figures as PNG: the paper's Figs. 3-9 for one run or a comparison.
+
+Every figure is a `matplotlib.figure.Figure` of its own, rendered to PNG by savefig's
+Agg printer: no pyplot, no figure manager, and matplotlib's backend (a notebook's
+interactive one, MPLBACKEND) is neither read nor switched."""
 from __future__ import annotations
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from ncptc_jax.app.io import atomic_savefig
 
-from ncptc_jax.app.io import atomic_savefig  # noqa: E402
+
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, **kw):
+    """(fig, axes) as pyplot.subplots returns them, on a standalone Figure (no pyplot)."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def _save(fig, path):
+    """Lay the figure out and write it as PNG (110 dpi), atomically."""
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=110)
-    plt.close(fig)
 
 
 def run_figures(arrs: dict, outdir, param_names, title=""):
@@ -21,7 +28,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
     outdir.mkdir(parents=True, exist_ok=True)
     t, e = arrs["t"], arrs["q"] - arrs["q_d"]
     n = e.shape[1]
-    fig, ax = plt.subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
+    fig, ax = subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
     for j in range(n):
         a = ax[j, 0]
         a.plot(t, e[:, j], label=f"e{j + 1}")
@@ -39,7 +46,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
         m = len(theta)
         cols = min(4, m)
         rows = int(np.ceil(m / cols))
-        fig, ax = plt.subplots(rows, cols, figsize=(3 * cols, 2.2 * rows), squeeze=False)
+        fig, ax = subplots(rows, cols, figsize=(3 * cols, 2.2 * rows), squeeze=False)
         for i in range(rows * cols):
             a = ax[i // cols, i % cols]
             if i >= m:
@@ -50,7 +57,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
             a.set_title(param_names[i] if i < len(param_names) else f"theta{i + 1}", fontsize=8)
         ax[0, 0].legend(fontsize=7)
         _save(fig, outdir / "parameters.png")
-        fig, a = plt.subplots(figsize=(7, 2.8))
+        fig, a = subplots(figsize=(7, 2.8))
         a.plot(t, np.linalg.norm(th, axis=1), label="||theta_hat||")
         a.axhline(np.linalg.norm(theta), color="k", ls="--", lw=0.8, label="||theta||")
         a.set_xlabel("t [s]")
@@ -58,7 +65,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
         _save(fig, outdir / "theta_norm.png")
         _param_errors_figure(t, th, theta, param_names, outdir / "param_errors.png", title)
 
-    fig, ax = plt.subplots(n, 1, figsize=(7, 2.2 * n), sharex=True, squeeze=False)
+    fig, ax = subplots(n, 1, figsize=(7, 2.2 * n), sharex=True, squeeze=False)
     for j in range(n):
         ax[j, 0].plot(t, arrs["tau"][:, j])
         ax[j, 0].set_ylabel(f"tau{j + 1} [N m]")
@@ -77,7 +84,7 @@ def _param_errors_figure(t, th, theta, param_names, path, title=""):
     worst = int(np.argmax(rel[-1]))
     plot = np.where(np.isfinite(rel), np.maximum(rel, 1e-9), np.nan)  # 0 -> floor; non-finite: gaps
     floored = np.abs(theta) < param_scale(theta)
-    fig, a = plt.subplots(figsize=(8, 3.6))
+    fig, a = subplots(figsize=(8, 3.6))
     for i in range(m):
         lab = names[i] + (" (s = 1e-3 max|theta|)" if floored[i] else "")
         if i == worst:
@@ -104,7 +111,7 @@ def comparison_figures(runs: dict, outdir):
     n = any_arr["q"].shape[1]
     # left: e with the bounds (Figs. 3/4); right: |e| on a log scale against the nearer
     # bound, where steady states that look like a flat 0 on the left differ by decades
-    fig, ax = plt.subplots(n, 2, figsize=(13, 2.6 * n), sharex=True, squeeze=False)
+    fig, ax = subplots(n, 2, figsize=(13, 2.6 * n), sharex=True, squeeze=False)
     for j in range(n):
         a, b = ax[j, 0], ax[j, 1]
         for name, r in runs.items():
@@ -124,7 +131,7 @@ def comparison_figures(runs: dict, outdir):
     ax[-1, 1].set_xlabel("t [s]")
     _save(fig, outdir / "errors_all.png")
 
-    fig, a = plt.subplots(figsize=(8, 3))
+    fig, a = subplots(figsize=(8, 3))
     for name, r in runs.items():
         if r["learns"]:
             a.plot(t, np.linalg.norm(r["theta_hat"], axis=1), label=name)
@@ -135,7 +142,7 @@ def comparison_figures(runs: dict, outdir):
     _save(fig, outdir / "theta_norm_all.png")
 
     k = len(runs)
-    fig, ax = plt.subplots(k, n, figsize=(4 * n, 1.9 * k), sharex=True, squeeze=False)
+    fig, ax = subplots(k, n, figsize=(4 * n, 1.9 * k), sharex=True, squeeze=False)
     for i, (name, r) in enumerate(runs.items()):
         for j in range(n):
             ax[i, j].plot(t, r["tau"][:, j], lw=0.8)
@@ -147,7 +154,7 @@ def latency_figure(lat_us, period_us, path, title=""):
     """Histogram (log counts) of the controller's compute time per step against the period,
     and the compute time over the run."""
     lat_us = np.asarray(lat_us)
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.4))
+    fig, ax = subplots(1, 2, figsize=(10, 3.4))
     hi = max(float(lat_us.max()), period_us) * 1.05
     ax[0].hist(lat_us, bins=np.linspace(0.0, hi, 120), color="C0")
     ax[0].set_yscale("log")
@@ -170,7 +177,7 @@ def tuning_curves_figure(curves: dict, path, title=""):
     """Best held-out cost so far of each tuning method against its budget spent (forward-
     rollout equivalents, left) and against its own wall time (right) (tuning.json
     `curves`: {method: [[fre, wall_s, heldout_cost or None], ...]})."""
-    fig, axes = plt.subplots(1, 2, figsize=(10.0, 3.6), sharey=True)
+    fig, axes = subplots(1, 2, figsize=(10.0, 3.6), sharey=True)
     for i, (method, pts) in enumerate(curves.items()):
         pts = [p for p in pts if p[2] is not None]
         if not pts:
@@ -196,7 +203,7 @@ def heldout_spread_figure(results: dict, path, title=""):
     entry has them (`costs`), every held-out rollout as a dot; the count of rollouts with
     a bound violation above each."""
     names = list(results)
-    fig, a = plt.subplots(figsize=(max(6.4, 1.1 * len(names) + 2), 3.8))
+    fig, a = subplots(figsize=(max(6.4, 1.1 * len(names) + 2), 3.8))
     for j, which in enumerate(("paper", "tuned")):
         for i, n in enumerate(names):
             s = results[n][which]

@@ -1,5 +1,7 @@
 """Atomic result files: write to a temporary file in the same folder, fsync, rename.
-A crash never leaves a half-written file under the final name."""
+A crash never leaves a half-written file under the final name. `to_toml` is the one TOML
+writer of the library's configs (tune, excite, compare-tuned; `ncptc init` formats its
+values through `toml_data` too)."""
 from __future__ import annotations
 
 import io as _io
@@ -7,9 +9,11 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
@@ -76,28 +80,57 @@ def atomic_savefig(fig, path, **kw) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def to_toml(d: dict) -> str:
-    """A config dict (tables of scalars, strings, lists, nested lists) as TOML text."""
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, (list, tuple, np.ndarray)):
-            return "[" + ", ".join(val(x) for x in list(v)) + "]"
-        if isinstance(v, (float, np.floating)):
-            return repr(float(v)) if np.isfinite(v) else ("inf" if v > 0 else "-inf")
-        return str(v)
-    out = []
-    for sec, tab in d.items():
-        if not isinstance(tab, dict):
-            out.insert(0, f"{sec} = {val(tab)}")
-            continue
-        out.append(f"[{sec}]")
-        for k, v in tab.items():
-            out.append(f"{k} = {val(v)}")
-        out.append("")
-    return "\n".join(out)
+def toml_data(obj, where: str = "<root>"):
+    """`obj` as the plain Python values TOML holds, for a TOML writer: numpy scalars become
+    Python scalars, numpy (and other array-like, e.g. jax) arrays and tuples become lists,
+    mappings become dicts (keys must be strings), and a mapping entry whose value is None
+    is left out. TOML has no null, and a config's absent key takes the loader's default, so
+    None stands for "not given": write None only where that default is what is meant (the
+    fields a loader fills with None when absent). None inside an array has no such meaning
+    and is a ValueError; a value of any other type is a TypeError; both name `where` (the
+    dotted path of the value)."""
+    if isinstance(obj, Mapping):
+        out = {}
+        for k, v in obj.items():
+            if not isinstance(k, str):
+                raise TypeError(f"{where}: a TOML key must be a string, got {type(k).__name__} {k!r}")
+            if v is not None:
+                out[str(k)] = toml_data(v, k if where == "<root>" else f"{where}.{k}")
+        return out
+    if isinstance(obj, (list, tuple)):
+        out = []
+        for i, v in enumerate(obj):
+            if v is None:
+                raise ValueError(f"{where}[{i}]: TOML has no null; an array cannot hold None")
+            out.append(toml_data(v, f"{where}[{i}]"))
+        return out
+    if isinstance(obj, bool):
+        return obj
+    if isinstance(obj, np.generic):
+        return toml_data(obj.item(), where)
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        return float(obj)
+    if isinstance(obj, str):
+        return str(obj)
+    if isinstance(obj, np.ndarray) or hasattr(obj, "__array__"):
+        a = np.asarray(obj)
+        return toml_data(a.item() if a.ndim == 0 else a.tolist(), where)
+    raise TypeError(f"{where}: {type(obj).__name__} {obj!r} has no TOML form")
+
+
+def to_toml(d: Mapping) -> str:
+    """The config dict `d` as TOML text (tomli_w, after `toml_data`): `tomllib.loads` of the
+    text gives back `toml_data(d)`: integers as integers, every other float exactly (its
+    shortest repr), +/-inf and NaN as TOML's `inf`, `-inf` and `nan`. A nested mapping is a
+    table at any depth (`[sweep.gains.nclptc]`, with quoted keys such as `"smc.k"`); each
+    table writes its plain keys first, then its sub-tables, each group in the order of
+    `d`. A value of None is left out (`toml_data`: the loader's default applies). Strings
+    are basic strings with escapes (quotes, backslashes, control characters) and any other
+    Unicode as is, so a string must hold no lone surrogate (the text would not encode to
+    UTF-8)."""
+    return tomli_w.dumps(toml_data(d))
 
 
 class JsonCheckpoint:

@@ -34,7 +34,10 @@ import numpy as np
 
 from ncptc_jax.app.config import ConfigError
 
-MANIFEST_KEYS = ("config_sha256", "n", "seed", "chunk", "device_batch", "controllers", "processes", "devices", "dtype")
+# what a resume must match (run_sweep): the study (config content, rows, seed, controllers,
+# dtype, library version) and the layout that cut it into chunks
+MANIFEST_KEYS = ("config_sha256", "library_version", "n", "seed", "chunk", "device_batch", "controllers", "processes",
+                 "devices", "dtype")
 
 
 # ----------------------------------------------------------------------------- processes
@@ -93,10 +96,84 @@ class Plan(NamedTuple):
     learns: bool
 
 
+def _model_file(cfg) -> Path | None:
+    model = ((cfg.get("_raw") or {}).get("arm") or {}).get("model")
+    if not isinstance(model, str) or model.lstrip().startswith("<") or not Path(model).suffix:
+        return None
+    return Path(model)
+
+
+def portable_raw(cfg) -> dict:
+    """The config as read (cfg['_raw'], overrides included) with a model file's path written
+    relative to the config's folder (cfg['_path']), so that it does not change when the
+    checkout moves."""
+    import copy
+
+    raw = copy.deepcopy(cfg.get("_raw", {k: v for k, v in cfg.items() if not k.startswith("_")}))
+    f = _model_file(cfg)
+    if f is not None and cfg.get("_path"):
+        import os
+
+        base = Path(cfg["_path"]).resolve().parent
+        raw["arm"]["model"] = Path(os.path.relpath(f.resolve(), base)).as_posix()
+    return raw
+
+
 def config_sha256(cfg) -> str:
-    """A digest of the config as read (cfg['_raw'], overrides included)."""
-    raw = cfg.get("_raw", {k: v for k, v in cfg.items() if not k.startswith("_")})
-    return hashlib.sha256(json.dumps(raw, sort_keys=True, default=lambda o: np.asarray(o).tolist()).encode()).hexdigest()
+    """The config's content hash: a digest of `portable_raw` and, for a model file, of the
+    file's bytes (so the same study in a moved checkout has the same hash)."""
+    h = hashlib.sha256(json.dumps(portable_raw(cfg), sort_keys=True,
+                                  default=lambda o: np.asarray(o).tolist()).encode())
+    f = _model_file(cfg)
+    if f is not None and f.is_file():
+        h.update(hashlib.sha256(f.read_bytes()).digest())
+    return h.hexdigest()
+
+
+content_sha256 = config_sha256
+
+
+def library_version() -> str:
+    """The installed ncptc-jax version (the package's own where it is not installed)."""
+    try:
+        from importlib.metadata import version
+
+        return version("ncptc-jax")
+    except Exception:  # noqa: BLE001 - a checkout on sys.path without metadata
+        import ncptc_jax
+
+        return ncptc_jax.__version__
+
+
+def sweep_config(sweep_dir):
+    """The validated config a sweep folder was run with, rebuilt from its sweep.json (the
+    raw config it records, a model file found relative to the config's original folder or,
+    after the checkout moved, relative to the sweep folder as recorded). ConfigError if the
+    folder is no sweep or the model file cannot be found."""
+    from ncptc_jax.app import config as _config
+
+    d = Path(sweep_dir)
+    mpath = d / "sweep.json"
+    if not mpath.is_file():
+        raise ConfigError("--from-sweep", f"{d}: no sweep.json (not a sweep folder)")
+    man = json.loads(mpath.read_text())
+    raw = man.get("config_raw")
+    if raw is None:
+        raise ConfigError("--from-sweep", f"{d}: sweep.json records no config (an older sweep): pass CONFIG")
+    import copy
+
+    raw = copy.deepcopy(raw)
+    rel = man.get("model_from_sweep")
+    if rel is not None:
+        cands = [Path(man.get("config") or ".").parent / raw["arm"]["model"], d / rel]
+        hit = next((c for c in cands if c.is_file()), None)
+        if hit is None:
+            raise ConfigError("arm.model", f"the sweep's model file is neither at {cands[0]} nor at {cands[1]}")
+        raw["arm"]["model"] = str(hit.resolve())
+    cfg = _config.validate(raw)
+    cfg["_raw"] = raw
+    cfg["_path"] = man.get("config")
+    return cfg
 
 
 def nominal_degrees(cfg, name: str, b):
@@ -123,9 +200,12 @@ def nominal_degrees(cfg, name: str, b):
 
     def deg(path, a, c):
         a, c = np.asarray(a, np.float64), np.asarray(c, np.float64)
-        nz = a != 0
+        # entries that are 0, or infinite and equal in both builds (learn.T_e = inf with
+        # learning.freeze = "never", tau_max = inf: no limit), do not scale with the model: degree 0
+        fixed = (a == 0) | (np.isinf(a) & (a == c))
         r = np.ones_like(a)
-        r[nz] = c[nz] / a[nz]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r[~fixed] = c[~fixed] / a[~fixed]
         d = np.log2(np.where(r > 0, r, np.nan))
         if not np.all(np.isfinite(d)) or np.max(np.abs(d - np.round(d)), initial=0.0) > 1e-3 \
                 or not set(np.round(d).ravel().tolist()) <= {0.0, 1.0, 2.0}:
@@ -190,6 +270,7 @@ def make_plan(cfg, name: str) -> Plan:
 def row_columns(plan: Plan, rows, index: np.ndarray) -> dict:
     """The table columns {name: numpy array} of rollouts `index` from their sim.sweep.Rows
     (numpy, leading axis len(index))."""
+    from ncptc_jax.app import sweep_io
     from ncptc_jax.sim import metrics as _metrics
     from ncptc_jax.sim import sweep as _sw
 
@@ -241,6 +322,8 @@ def row_columns(plan: Plan, rows, index: np.ndarray) -> dict:
         cols["param_worst_name"] = [str(names[w]) if o else None for w, o in zip(worst, ok)]
         for i in range(m):
             cols[f"param_error_{i}"] = rel[:, i]
+    else:  # a controller that estimates nothing: its parameter-error columns are null
+        cols.update(dict.fromkeys(sweep_io.param_columns(m)))
     return cols
 
 
@@ -279,15 +362,21 @@ def _device_batch(sw_value: int) -> int:
     return 64 if jax.devices()[0].platform == "cpu" else 0
 
 
-def _manifest(cfg, n, seed, B, S, controllers) -> dict:
+def _manifest(cfg, n, seed, B, S, controllers, out) -> dict:
     import jax
 
     from ncptc_jax.app.build import resolve_dtype
 
-    return {"config": cfg.get("_path"), "config_sha256": config_sha256(cfg), "n": int(n), "seed": int(seed),
-            "chunk": int(B), "device_batch": int(S), "controllers": list(controllers),
+    import os
+
+    f = _model_file(cfg)
+    rel = None
+    if f is not None and f.is_file():
+        rel = Path(os.path.relpath(f.resolve(), Path(out).resolve())).as_posix()
+    return {"config": cfg.get("_path"), "config_sha256": config_sha256(cfg), "library_version": library_version(),
+            "n": int(n), "seed": int(seed), "chunk": int(B), "device_batch": int(S), "controllers": list(controllers),
             "processes": jax.process_count(), "devices": jax.device_count(),
-            "dtype": resolve_dtype(cfg["run"]["dtype"])}
+            "dtype": resolve_dtype(cfg["run"]["dtype"]), "config_raw": portable_raw(cfg), "model_from_sweep": rel}
 
 
 def run_sweep(cfg, out, n: int | None = None, chunk: int | None = None, seed: int | None = None,
@@ -323,7 +412,7 @@ def run_sweep(cfg, out, n: int | None = None, chunk: int | None = None, seed: in
     spec0 = plans[0].spec
     in_cols = list(dict.fromkeys(c for pl in plans for c in pl.spec.input_columns()))
     sch = sweep_io.schema(in_cols, spec0.n, spec0.m, plans[0].built.param_names)
-    man = _manifest(cfg, n, seed, B, S, names)
+    man = _manifest(cfg, n, seed, B, S, names, out)
     mpath = out / "sweep.json"
     if resume and mpath.is_file():
         old = json.loads(mpath.read_text())
@@ -461,8 +550,9 @@ def replay(cfg, name: str, sweep_dir, row: int):
     `ncptc run` records (the config's run.record_every): (Built of that rollout, trajectory
     as numpy, wall seconds incl. compile). The Built's params are the row's, its theta the
     row's payload-scaled true parameters, so api.run_metrics gives the row's metrics.
-    ConfigError if the config is not the sweep's, the controller was not swept, the row
-    is out of range, or the recomputed inputs differ from the row's in the table."""
+    cfg None: the config the sweep folder records (`sweep_config`). ConfigError if the
+    config is not the sweep's, the controller was not swept, the row is out of range, or
+    the recomputed inputs differ from the row's in the table."""
     import jax
 
     from ncptc_jax.app import sweep_io
@@ -473,7 +563,9 @@ def replay(cfg, name: str, sweep_dir, row: int):
     if not mpath.is_file():
         raise ConfigError("--from-sweep", f"{d}: no sweep.json (not a sweep folder)")
     man = json.loads(mpath.read_text())
-    if man["config_sha256"] != config_sha256(cfg):
+    if cfg is None:
+        cfg = sweep_config(d)
+    elif man["config_sha256"] != config_sha256(cfg):
         raise ConfigError("--from-sweep", f"{d} was run with another config ({man.get('config')}); pass that config")
     if name not in man["controllers"]:
         raise ConfigError("--controller", f"{name!r} was not swept in {d}; swept: {man['controllers']}")

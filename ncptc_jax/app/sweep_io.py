@@ -14,12 +14,15 @@ figures (PNG). Host side; no compilation.
     DIR/summary.json            quantiles of every metric, the violating and diverged counts
                                 and the Clopper-Pearson bound, per controller (process 0)
     DIR/figures/*.png           histograms and the worst rollouts against their bounds
+                                (standalone matplotlib Figures: no pyplot, no backend switch)
 
 The table's columns (`schema`): controller, index, the inputs (sim/sweep.py: Spec.input_columns),
 then the metrics, named as metrics.json names them, per joint j or parameter i with a
 suffix: ppb_violations, ppb_first_violation, ppb_min_margin, violation_depth, diverged,
 divergence_time, nonfinite_steps, ie_time, rmse_j, iae_j, settle_time_j, tau_peak_j,
-param_error_final, param_error_worst_final, param_worst_name, param_error_i. Every value
+param_error_final, param_error_worst_final, param_worst_name, param_error_i (null for a
+controller that does not learn); the names are this module's column tuples (SCALAR_METRICS,
+JOINT_METRICS, PARAM_SUMMARY_METRICS), and a writer gives exactly them (`to_table`). Every value
 that is not finite is null (as in metrics.json); the parameter names are in the file's
 metadata (`param_names`) and in summary.json.
 """
@@ -39,19 +42,35 @@ BOOL_COLUMNS = ("diverged",)
 QUANTILES = (("min", 0.0), ("q01", 0.01), ("q05", 0.05), ("q25", 0.25), ("median", 0.5), ("q75", 0.75),
              ("q95", 0.95), ("q99", 0.99), ("max", 1.0))
 
+# The metric columns, the one list that `schema` (what the table holds) and `to_table`
+# (what a writer must give) read: in table order, the rollout's scalars, then NAME_j for
+# each joint j and each NAME of JOINT_METRICS, then (learning controllers; null for the
+# others) the parameter-error summary and param_error_i for each arm parameter i.
+ID_COLUMNS = ("controller", "index")
+SCALAR_METRICS = ("ppb_violations", "ppb_first_violation", "ppb_min_margin", "violation_depth", "diverged",
+                  "divergence_time", "nonfinite_steps", "ie_time")
+JOINT_METRICS = ("rmse", "iae", "settle_time", "tau_peak")
+PARAM_SUMMARY_METRICS = ("param_error_final", "param_error_worst_final", "param_worst_name")
+PARAM_METRIC = "param_error"
+
+
+def param_columns(m: int) -> list[str]:
+    """The parameter-error columns for m arm parameters (a controller that does not learn
+    gives them as None: all null)."""
+    return [*PARAM_SUMMARY_METRICS, *(f"{PARAM_METRIC}_{i}" for i in range(m))]
+
 
 def metric_columns(n: int, m: int) -> list[str]:
     """The metric columns of a table for n joints and m arm parameters, in order."""
-    cols = ["ppb_violations", "ppb_first_violation", "ppb_min_margin", "violation_depth", "diverged",
-            "divergence_time", "nonfinite_steps", "ie_time"]
-    for name in ("rmse", "iae", "settle_time", "tau_peak"):
+    cols = list(SCALAR_METRICS)
+    for name in JOINT_METRICS:
         cols += [f"{name}_{j}" for j in range(n)]
-    cols += ["param_error_final", "param_error_worst_final", "param_worst_name"]
-    return cols + [f"param_error_{i}" for i in range(m)]
+    return cols + param_columns(m)
 
 
 def schema(input_columns, n: int, m: int, param_names=()):
-    """The pyarrow schema of a sweep's table (every part file has all of it)."""
+    """The pyarrow schema of a sweep's table (every part file has all of it): ID_COLUMNS,
+    the inputs, then metric_columns(n, m)."""
     import pyarrow as pa
 
     def typ(c):
@@ -63,20 +82,39 @@ def schema(input_columns, n: int, m: int, param_names=()):
             return pa.bool_()
         return pa.float64()
 
-    cols = ["controller", "index", *input_columns, *metric_columns(n, m)]
+    cols = [*ID_COLUMNS, *input_columns, *metric_columns(n, m)]
+    if len(set(cols)) != len(cols):
+        dup = sorted({c for c in cols if cols.count(c) > 1})
+        raise ValueError(f"sweep table schema: duplicate columns {dup}")
     meta = {b"param_names": json.dumps(list(param_names)).encode()}
     return pa.schema([pa.field(c, typ(c)) for c in cols], metadata=meta)
 
 
 def to_table(cols: dict, sch):
-    """A pyarrow Table of the columns {name: sequence} (missing columns: null; float
-    values that are not finite: null)."""
+    """A pyarrow Table of the columns {name: sequence or None} with exactly the names of
+    the schema `sch`: None is an all-null column; float values that are not finite are
+    null. ValueError naming every schema column that is not given and every given name
+    the schema does not have (a misspelt metric is an error, never a null column), or the
+    columns whose lengths differ."""
     import pyarrow as pa
 
-    length = len(next(iter(cols.values()))) if cols else 0
+    names = list(sch.names)
+    missing = [c for c in names if c not in cols]
+    unknown = [c for c in cols if c not in set(names)]
+    if missing or unknown:
+        msg = []
+        if missing:
+            msg.append(f"missing columns {missing}")
+        if unknown:
+            msg.append(f"unknown columns {unknown} (not in the schema)")
+        raise ValueError("sweep table: " + "; ".join(msg))
+    lengths = {c: len(v) for c, v in cols.items() if v is not None}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"sweep table: columns of different lengths {lengths}")
+    length = next(iter(lengths.values()), 0)
     arrays = []
     for f in sch:
-        v = cols.get(f.name)
+        v = cols[f.name]
         if v is None:
             arrays.append(pa.nulls(length, f.type))
         elif pa.types.is_floating(f.type):
@@ -226,19 +264,15 @@ def sweep_figures(table, n: int, outdir, worst=None, title: str = "") -> list[Pa
     parameter error (log10), one row per controller; and, where `worst` is given
     ({controller: [(index, t, e (T, n), lower (T, n), upper (T, n)), ...]}), the worst
     rollouts' errors against their bounds. Returns the files written."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import pyarrow.compute as pc
 
-    from ncptc_jax.app.figures import _save
+    from ncptc_jax.app.figures import _save, subplots
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     ctrls = list(dict.fromkeys(table.column("controller").to_pylist()))
     files = []
-    fig, ax = plt.subplots(len(ctrls), 2 + n, figsize=(3.2 * (2 + n), 2.6 * len(ctrls)), squeeze=False)
+    fig, ax = subplots(len(ctrls), 2 + n, figsize=(3.2 * (2 + n), 2.6 * len(ctrls)), squeeze=False)
     for r, c in enumerate(ctrls):
         t = table.filter(pc.equal(table.column("controller"), c))
         mm = _column(t, "ppb_min_margin")
@@ -265,7 +299,7 @@ def sweep_figures(table, n: int, outdir, worst=None, title: str = "") -> list[Pa
         for c, runs in worst.items():
             if not runs:
                 continue
-            fig, ax = plt.subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
+            fig, ax = subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
             for i, (idx, t, e, lo, hi) in enumerate(runs):
                 col = f"C{i % 10}"
                 for j in range(n):

@@ -236,7 +236,7 @@ def time_bound(cfg):
 # configured value above it): they keep every tuned gain finite and inside the config's
 # ranges (gains <= 1e6, lam <= 100; with mu <= 6.05 and iota <= 4.001, lam <= 28.3, so
 # omega's bound e^{lam/2e}/k stays below 1e6 for k >= k_min).
-CAPS = {"k": 1e4, "mu": 6.0, "lam": 3.0, "omega": 1e4, "Tc": 100.0, "Gamma": 1e4}
+CAPS = {"k": 1e4, "mu": 6.0, "lam": 3.0, "omega": 1e4, "Tc": 100.0, "Gamma": 1e4, "K_r": 1e3}
 
 
 def capped_exp(u, cap):
@@ -265,6 +265,8 @@ class PredefinedTimeTuning:
         omega = bound(k, lam, mu) + E(u_omega)              ->  omega >= 1/(k(iota-1)) + e^{lam/2e}/k
         Tc    = Tc_floor + E(u_Tc)                          ->  Tc >= the user's floor
         Gamma = Gamma_0 E(u_Gamma)   (a multiplier of the configured per-parameter Gamma)
+        K_r   = K_r0 E(u_K_r)        (with spec.tune_K_r: a multiplier of the configured (n,)
+                                      robust gain, which must be > 0: the start and the unit)
 
     k acts on the loop only through omega k (the gain of phi, laws/sliding.py), and the
     omega bound is omega k >= 1/(iota - 1) + e^{lam/2e}, free of k: (k, omega) -> (c k,
@@ -277,11 +279,13 @@ class PredefinedTimeTuning:
     (n,), else one shared scalar each; gamma: 'scalar', one multiplier, or 'diagonal', one
     per estimated parameter (m,))."""
 
-    names = ("k", "mu", "lam", "omega", "Tc", "Gamma")
+    names = ("k", "mu", "lam", "omega", "Tc", "Gamma", "K_r")
 
     def names_for(self, spec) -> tuple:
-        """The names of u under `spec`: without k where spec.k_fixed holds it."""
-        return tuple(n for n in self.names if not (n == "k" and spec.k_fixed))
+        """The names of u under `spec`: without k where spec.k_fixed holds it, with K_r only
+        where spec.tune_K_r tunes it."""
+        return tuple(n for n in self.names if not (n == "k" and spec.k_fixed)
+                     and not (n == "K_r" and not spec.tune_K_r))
 
     def excesses(self, gains, spec) -> dict:
         """The configured gains' excess over each floor (NumPy; joint-averaged without
@@ -292,7 +296,7 @@ class PredefinedTimeTuning:
         iota = lam / (1 + mu)
         bound = np.asarray(omega_bound(k, lam, mu), np.float64)
         return {"k": k - spec.k_min, "mu": mu - spec.mu_min, "lam": iota - 1 - spec.iota_margin_min,
-                "omega": om - bound, "Tc": float(gains.Tc) - spec.Tc_floor, "Gamma": 1.0}
+                "omega": om - bound, "Tc": float(gains.Tc) - spec.Tc_floor, "Gamma": 1.0, "K_r": 1.0}
 
     def caps_for(self, gains, spec) -> tuple:
         """TuneSpec.caps for these configured gains: CAPS, each widened to 4x the configured
@@ -310,6 +314,8 @@ class PredefinedTimeTuning:
         m = int(np.shape(gains.learn.Gamma)[0])
         g1 = float(log_excess(1.0, C["Gamma"]))  # the multiplier 1
         out["Gamma"] = [g1] * m if spec.gamma == "diagonal" else g1
+        if spec.tune_K_r:
+            out["K_r"] = float(log_excess(1.0, C["K_r"]))  # the multiplier 1
         return out
 
     def constrained(self, u, spec):
@@ -324,7 +330,10 @@ class PredefinedTimeTuning:
         lam = (1.0 + mu) * (1.0 + spec.iota_margin_min + E("lam"))
         omega = omega_bound(k, lam, mu) + E("omega")
         Tc = spec.Tc_floor + E("Tc")
-        return dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=E("Gamma"))
+        out = dict(k=k, mu=mu, lam=lam, omega=omega, Tc=Tc, Gamma=E("Gamma"))
+        if spec.tune_K_r:
+            out["K_r"] = E("K_r")  # a multiplier of the configured K_r
+        return out
 
     def apply(self, gains, u, spec):
         c = self.constrained(u, spec)
@@ -332,7 +341,8 @@ class PredefinedTimeTuning:
         full = lambda v: jnp.broadcast_to(jnp.asarray(v, dt), gains.smc.k.shape)  # scalar or (n,)
         smc = gains.smc._replace(k=full(c["k"]), mu=full(c["mu"]), lam=full(c["lam"]), omega=full(c["omega"]))
         learn = gains.learn._replace(Gamma=gains.learn.Gamma * c["Gamma"].astype(dt))
-        return gains._replace(smc=smc, Tc=c["Tc"].astype(dt), learn=learn)
+        K_r = gains.K_r * c["K_r"].astype(dt) if "K_r" in c else gains.K_r
+        return gains._replace(smc=smc, Tc=c["Tc"].astype(dt), learn=learn, K_r=K_r)
 
     def margins(self, u, spec):
         """(omega_margin, iota_margin), the smallest over the joints."""
@@ -350,6 +360,9 @@ class PredefinedTimeTuning:
         g0 = np.asarray(raw["learning"]["Gamma"], np.float64)
         g = g0 * np.asarray(values["Gamma"], np.float64)
         raw["learning"]["Gamma"] = float(g) if g.ndim == 0 else g.tolist()
+        if "K_r" in values:
+            kr = np.asarray(raw["nclptc"]["K_r"], np.float64) * float(values["K_r"])
+            raw["nclptc"]["K_r"] = float(kr) if kr.ndim == 0 else kr.tolist()
         return raw
 
 

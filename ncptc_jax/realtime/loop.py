@@ -69,7 +69,9 @@ def run_loop(rt: RealTimeController, seconds: float, paced: bool = True, spin_us
 
     Returns the recorded arrays (dict of numpy): t (steps,), q, qd, tau (steps, n),
     theta_hat (steps, m), lambda_min, ie_time (steps,), late_us (steps,): how late each
-    period started [us] (0 unpaced)."""
+    period started [us] (0 unpaced), latency_us (steps,): each update's compute time
+    (RealTimeController.last_latency_s) [us], every period's however long the run (the
+    controller's own account keeps a fixed window)."""
     check_pacing(spin_us, warm_us)
     if not gc_off:
         return _run_loop(rt, seconds, paced, spin_us, warm_us, after_update)
@@ -99,6 +101,7 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
     rec["ie_time"] = np.full(steps, np.inf)
     rec["t"] = np.arange(steps) * dt
     rec["late_us"] = np.zeros(steps)
+    rec["latency_us"] = np.zeros(steps)
     rt.activate(d.qpos.copy(), d.qvel.copy())
     auto = warm_us == "auto"  # lead = a running estimate of the prewarm's own time + AUTO_MARGIN_S
     est = AUTO_START_S
@@ -129,6 +132,7 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
         rec["theta_hat"][k] = rt.theta_hat
         rec["lambda_min"][k] = rt.lambda_min
         rec["ie_time"][k] = rt.ie_time
+        rec["latency_us"][k] = rt.last_latency_s * 1e6
         d.qfrc_applied[:] = tau
         mujoco.mj_step(m, d)
     rt.deactivate()
@@ -138,7 +142,7 @@ def _run_loop(rt: RealTimeController, seconds: float, paced: bool, spin_us: floa
 def response_stats(late_us, latency_us, period_s) -> dict:
     """What a robot sees of a paced loop: per period, the torque is ready `late + compute`
     after the period's start (late_us: how late the period started, run_loop's; latency_us:
-    update's compute time, RealTimeController.latencies_us) [us], arrays of one length.
+    update's compute time, run_loop's latency_us) [us], arrays of one length.
     Returns response_p50_us, response_p99_us, response_p999_us and response_misses (the
     periods whose torque was ready after the period of period_s [s] ended)."""
     r = np.asarray(late_us, float) + np.asarray(latency_us, float)

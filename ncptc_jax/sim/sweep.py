@@ -49,13 +49,22 @@ from ncptc_jax.models import plants
 from ncptc_jax.sim import rollout
 
 FAULT_INPUTS = ("d_amp", "d_freq", "d_phase", "d_bias", "noise_q", "noise_qd")
-STREAMS = {name: i for i, name in enumerate(("e0", "payload", "nominal", "theta_hat0_scale", *FAULT_INPUTS, "noise"))}
+
+
+def stream_id(name: str) -> int:
+    """The fold_in id of input `name`'s stream: a CRC of the name (below 2^30), so that a
+    row's draw of one input does not depend on which other inputs exist or their order."""
+    return zlib.crc32(name.encode()) & 0x3FFFFFFF
+
+
+STREAMS = {name: stream_id(name) for name in ("e0", "payload", "nominal", "theta_hat0_scale", *FAULT_INPUTS, "noise")}
 PARAM_SCALE_FLOOR = 1e-3  # learning.PARAM_SCALE_FLOOR (the floored relative scale)
 
 
 def gain_stream(path: str) -> int:
-    """The fold_in id of the multiplier of gain `path` (stable: a CRC of the path)."""
-    return 1000 + (zlib.crc32(path.encode()) & 0x3FFFFFFF)
+    """The fold_in id of the multiplier of gain `path` (stable: a CRC of 'gain:' + path, so
+    it never meets an input's stream_id)."""
+    return stream_id("gain:" + path)
 
 
 def gain_column(path: str) -> str:

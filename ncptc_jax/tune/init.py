@@ -84,10 +84,12 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tomlkit
 
 from ncptc_jax.app import build
 from ncptc_jax.app import config as config_mod
 from ncptc_jax.app.config import ConfigError
+from ncptc_jax.app.io import toml_data
 from ncptc_jax.controllers import registry
 from ncptc_jax.tune import excite
 
@@ -139,25 +141,18 @@ def _vals(xs, digits=6):
     return [_sig(x, digits) for x in xs]
 
 
-def _fmt(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        import json
-
-        return json.dumps(v)
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return "[" + ", ".join(_fmt(x) for x in list(v)) + "]"
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        if not math.isfinite(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v) if v == 0 or 1e-4 <= abs(v) < 1e6 else f"{v:.6g}".replace("e+0", "e").replace("e+", "e")
-    return str(v)
+def _toml(value) -> str:
+    """`value` as TOML text: `toml_data` (app/io.py, the library's TOML writer's conversion:
+    numpy to Python, tuples to lists) formatted by tomlkit, arrays inline."""
+    return tomlkit.item(toml_data(value)).as_string()
 
 
 class _Doc:
-    """A TOML text with comments: tables of `key = value` lines, each after its comment."""
+    """A commented TOML text: tables of `key = value` lines (a value is a scalar or an
+    array), each after its comment or with it on the line where it fits. Keys, table names
+    and values are formatted by tomlkit (`_toml`); `raw` is what `tomllib` reads back from
+    `text()`. A value of None is not written (TOML has no null; the loader's default
+    applies)."""
 
     def __init__(self):
         self.lines: list[str] = []
@@ -174,19 +169,22 @@ class _Doc:
             self.lines.append("")
         if note:
             self.comment(note)
-        self.lines.append(f"[{name}]")
+        self.lines.append(f"[{tomlkit.key(name).as_string()}]")
         self.raw[name] = {}
         self._sec = name
 
     def kv(self, key: str, value, note: str | None = None):
-        line = f"{key} = {_fmt(value)}"
+        if value is None:
+            return
+        value = toml_data(value, f"{self._sec}.{key}")
+        line = f"{tomlkit.key(key).as_string()} = {_toml(value)}"
         if note and len(line) + len(note) + 3 <= 110 and "\n" not in note:
             self.lines.append(f"{line}  # {note}")
         else:
             if note:
                 self.comment(note)
             self.lines.append(line)
-        self.raw[self._sec][key] = value.tolist() if isinstance(value, np.ndarray) else value
+        self.raw[self._sec][key] = value
 
     def text(self) -> str:
         return "\n".join(self.lines) + "\n"

@@ -33,6 +33,7 @@ import numpy as np
 from ncptc_jax.app import build
 from ncptc_jax.app import config
 from ncptc_jax.controllers import registry
+from ncptc_jax.laws import learning
 from ncptc_jax.laws import references
 from ncptc_jax.sim import rollout
 from ncptc_jax.tune import search
@@ -63,7 +64,9 @@ class Setup(NamedTuple):
 def spec_from(tc: dict) -> tuner.TuneSpec:
     return tuner.TuneSpec(Tc_floor=tc["Tc_floor"], w_ise=tc["w_ise"], w_effort=tc["w_effort"], w_tv=tc["w_tv"],
                           w_barrier=tc["w_barrier"], w_param=tc["w_param"], w_violation=tc["w_violation"],
-                          w_param_window=tc["w_param_window"], per_joint=tc["per_joint"], gamma=tc["gamma"])
+                          w_param_window=tc["w_param_window"], per_joint=tc["per_joint"], gamma=tc["gamma"],
+                          barrier_level=tc["barrier_level"], w_tail=tc["w_tail"], tail_fraction=tc["tail_fraction"],
+                          tune_K_r=tc["tune_K_r"])
 
 
 def setup(cfg, name: str | None = None) -> Setup:
@@ -84,6 +87,12 @@ def setup(cfg, name: str | None = None) -> Setup:
     if tc["gamma"] == "diagonal" and name != "nclptc":
         raise config.ConfigError("tuning.gamma", f"'diagonal' is NCLPTC's (learning.Gamma); {name!r} tunes a "
                                  "scalar multiplier of its own Gamma")
+    if tc["tune_K_r"] and name != "nclptc":
+        raise config.ConfigError("tuning.tune_K_r", f"true tunes NCLPTC's robust gain nclptc.K_r; {name!r} tunes "
+                                 "multipliers of its own gains: leave it false")
+    if tc["tune_K_r"] and not np.all(np.asarray(cfg["nclptc"]["K_r"], np.float64) > 0):
+        raise config.ConfigError("tuning.tune_K_r", f"needs nclptc.K_r > 0 on every joint (the start and the unit of "
+                                 f"the tuned multiplier); got {cfg['nclptc']['K_r']}")
     if not tc["tune_k"] and name != "nclptc":
         raise config.ConfigError("tuning.tune_k", f"false holds NCLPTC's k (which acts only through omega k); "
                                  f"{name!r} tunes multipliers of its own gains: leave it true")
@@ -107,14 +116,48 @@ def setup(cfg, name: str | None = None) -> Setup:
         spec = spec._replace(caps=tmap.caps_for(b.params.gains, spec))
     if not tc["tune_k"]:
         spec = spec._replace(k_fixed=tuple(np.asarray(b.params.gains.smc.k, np.float64).ravel().tolist()))
-    q_d0 = references.derivatives(b.params.ref, jnp.asarray(0.0, b.params.q0.dtype))[0]
-    ktr, kho = jax.random.split(jax.random.PRNGKey(tc["seed"]))
-    train = tuner.make_batch(b.params, tc["batch"], ktr, tc["e0_spread"], tc["payload_spread"], q_d0, b.theta)
-    held = tuner.make_batch(b.params, tc["heldout"], kho, tc["e0_spread"], tc["payload_spread"], q_d0, b.theta)
+    if tc["distribution"] == "sweep":
+        train, held = sweep_batches(cfg, name, b, tc["seed"], tc["batch"], tc["heldout"])
+    else:
+        q_d0 = references.derivatives(b.params.ref, jnp.asarray(0.0, b.params.q0.dtype))[0]
+        ktr, kho = jax.random.split(jax.random.PRNGKey(tc["seed"]))
+        train = tuner.make_batch(b.params, tc["batch"], ktr, tc["e0_spread"], tc["payload_spread"], q_d0, b.theta)
+        held = tuner.make_batch(b.params, tc["heldout"], kho, tc["e0_spread"], tc["payload_spread"], q_d0, b.theta)
     devices = shard_devices(tc["shard"], tc["batch"], tc["heldout"])
     if devices:
         train, held = shard(train, devices), shard(held, devices)
     return Setup(cfg, b, spec, train, held, name)
+
+
+def sweep_rows(seed: int, batch: int, heldout: int) -> tuple[range, range]:
+    """The [sweep] rows a tune with tuning.distribution = 'sweep' draws under `seed`:
+    (training rows, held-out rows), the rows `ncptc sweep --seed seed` would run first."""
+    return range(0, batch), range(batch, batch + heldout)
+
+
+def sweep_batches(cfg, name: str, b: build.Built, seed: int, batch: int, heldout: int):
+    """(train, held) tuner.Batch of rows of the config's [sweep] distributions
+    (`sweep_rows`): each row's inputs (initial error, payload, nominal model, initial
+    estimate, disturbance, sensor noise and its key) exactly as sim.sweep.row_params draws
+    them from fold_in(PRNGKey(seed), row). theta (B, m): payload x the arm's true
+    parameters, theta_scale their floored scale. cfg: the config as tuned (`setup`)."""
+    from ncptc_jax.app import sweep as app_sweep
+    from ncptc_jax.sim import sweep as sim_sweep
+
+    plan = app_sweep.make_plan(cfg, name)
+    root = jax.random.PRNGKey(seed)
+    rows = jax.jit(jax.vmap(lambda k: sim_sweep.row_params(plan.spec, plan.base, root, k)))
+
+    def one(r):
+        inputs, params = rows(jnp.asarray(np.asarray(r), jnp.int32))
+        pay = np.asarray(inputs["payload"], np.float64)
+        th = pay[:, None] * np.asarray(b.theta, np.float64)[None]
+        dt = b.params.q0.dtype
+        return tuner.Batch(params, jnp.asarray(th, dt), jnp.asarray(learning.parameter_scale(th), dt),
+                           jnp.asarray(pay, dt))
+
+    tr, ho = sweep_rows(seed, batch, heldout)
+    return one(tr), one(ho)
 
 
 def shard_devices(mode, *sizes):
@@ -150,7 +193,9 @@ def shard(batch: tuner.Batch, devices) -> tuner.Batch:
 
 def tuned_config(raw, u, spec, name="nclptc"):
     """The complete config (a TOML dict) with the tuned gains written in, the tuning torque
-    limit kept as controller.tau_max, the [tuning] table dropped."""
+    limit kept as controller.tau_max, the [tuning] table dropped, except, for a tune over
+    the [sweep] distributions, its distribution, seed, batch and heldout: the rows it
+    trained and checked on, which a certificate of the tuned config refuses to reuse."""
     c = {k: tuner.as_number(v) for k, v in tuner.constrained(u, spec, name).items()}
     raw = copy.deepcopy(raw)
     raw.setdefault("controller", {})["name"] = name
@@ -160,7 +205,11 @@ def tuned_config(raw, u, spec, name="nclptc"):
         new = np.minimum(lim, old)  # a number or a per-joint list, as either was written
         raw["controller"]["tau_max"] = float(new) if new.ndim == 0 else new.tolist()
     tuner.tuning_map(name).write_config(raw, c, name, config.SCHEMA[name])
-    raw.pop("tuning", None)
+    tc = raw.pop("tuning", None) or {}
+    if tc.get("distribution") == "sweep":  # what a certificate must not reuse (tune/certify.py)
+        raw["tuning"] = {"distribution": "sweep", "seed": tc.get("seed", config.SCHEMA["tuning"]["seed"][1]),
+                         "batch": tc.get("batch", config.SCHEMA["tuning"]["batch"][1]),
+                         "heldout": tc.get("heldout", config.SCHEMA["tuning"]["heldout"][1])}
     return raw
 
 
@@ -454,8 +503,10 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
     finite = lambda m: methods[m]["train_cost"] if methods[m]["train_cost"] is not None else math.inf
     if tc["select"] == "gradient" and "gradient" in methods:
         sel = "gradient"
-    else:
-        sel = min(methods, key=finite)
+    else:  # the lowest training cost among the methods whose best kept every held-out rollout finite
+        kept = [m for m in methods if methods[m]["heldout"]["cost"] is not None
+                and not methods[m]["heldout"]["diverged_rollouts"]]
+        sel = min(kept or methods, key=finite)
     u_sel = unravel(jnp.asarray(state["methods"][sel]["best_u"], b.dtype))
     h_sel = methods[sel]["heldout"]
     names = [k for k in tuner.tunable(name, spec)]

@@ -14,7 +14,9 @@ ISE, effort, total variation of tau, a barrier on the smallest performance-bound
 and, for an identification-aware tune, the mean squared relative error of the estimated
 parameters at the end of the rollout (floored as the metrics floor it), the same error
 averaged over the window from T_f = T_s + T_c + T_e on, and the depth of bound violations
-over time. The tuning cost is its mean over a batch (`make_cost`).
+over time. The tuning cost is its mean over a batch (`make_cost`), with a tail term for
+a tune over a distribution: the mean barrier over the worst fraction of the batch (a CVaR
+of the smallest margin, `tail_terms`).
 
 Gradients (`value_and_grad`): forward mode (jacfwd: its cost grows with the number of
 variables p, no per-step memory) or reverse mode through the scan (a cost independent of
@@ -74,9 +76,16 @@ class TuneSpec(NamedTuple):
     # NCLPTC: the configured k, one per joint, held fixed instead of tuned (the scalar map uses
     # their mean); () tunes k. k enters the law only through omega k (nclptc.PredefinedTimeTuning)
     k_fixed: tuple = ()
+    # the tail term: w_tail x the mean barrier over the tail_fraction of the batch with the
+    # smallest margins (`tail_terms`)
+    w_tail: float = 0.0
+    tail_fraction: float = 0.1
+    # NCLPTC: one multiplier of the configured robust gain nclptc.K_r (n,) tuned beside the
+    # other gains (PredefinedTimeTuning)
+    tune_K_r: bool = False
 
 
-TERMS = ("ise", "effort", "tv", "barrier", "param", "param_window", "violation")
+TERMS = ("ise", "effort", "tv", "barrier", "tail", "param", "param_window", "violation")
 TRACKING_TERMS = ("ise", "effort", "tv", "barrier")
 
 
@@ -102,10 +111,9 @@ def tuning_map(name: str):
 
 
 def tunable(name: str, spec: TuneSpec | None = None) -> tuple:
-    """The names of u for controller `name` (with `spec`: NCLPTC without k where
-    spec.k_fixed holds it)."""
-    tmap = tuning_map(name)
-    return tuple(tmap.names if spec is None else tmap.names_for(spec))
+    """The names of u for controller `name` under `spec` (default TuneSpec(): NCLPTC's six;
+    without k where spec.k_fixed holds it, with K_r where spec.tune_K_r tunes it)."""
+    return tuple(tuning_map(name).names_for(spec if spec is not None else TuneSpec()))
 
 
 def init_u(gains, spec: TuneSpec, name: str = "nclptc"):
@@ -179,7 +187,8 @@ def cost_terms(met: rollout.Metrics, theta_hat, theta, theta_scale, spec: TuneSp
     """The weighted terms of one rollout's cost, each a scalar (TERMS):
 
     ise, effort, tv: w_ise sum_j int e_j^2, w_effort sum_j int tau_j^2, w_tv sum_j TV(tau_j);
-    barrier: w_barrier softplus(5 (level - min_margin) / level);
+    barrier: w_barrier softplus(5 (level - min_margin) / level) (`margin_barrier`);
+    tail: 0 here: a batch term, each rollout's share written by make_cost (`tail_terms`);
     param: w_param mean_i ((theta_hat_i - theta_i) / s_i)^2 at the end of the rollout
       (theta_hat (m,), theta (m,) the true parameters, theta_scale (m,) s_i; 0 for a
       controller that estimates nothing, m = 0);
@@ -189,7 +198,7 @@ def cost_terms(met: rollout.Metrics, theta_hat, theta, theta_scale, spec: TuneSp
     A weight of 0 gives an exact 0 (no 0 * inf)."""
     z = jnp.zeros((), met.min_margin.dtype)
     w = lambda c, x: (c * x) if c else z
-    barrier = jax.nn.softplus((spec.barrier_level - met.min_margin) / spec.barrier_level * 5.0)
+    barrier = margin_barrier(met.min_margin, spec)
     learns = theta_hat.shape[-1] > 0
     param = _rel_sq(theta_hat, theta, theta_scale) if learns and spec.w_param else z
     if learns and spec.w_param_window:
@@ -199,9 +208,34 @@ def cost_terms(met: rollout.Metrics, theta_hat, theta, theta_scale, spec: TuneSp
     else:
         param_window = z
     return {"ise": w(spec.w_ise, jnp.sum(met.ise)), "effort": w(spec.w_effort, jnp.sum(met.effort)),
-            "tv": w(spec.w_tv, jnp.sum(met.tau_tv)), "barrier": w(spec.w_barrier, barrier),
+            "tv": w(spec.w_tv, jnp.sum(met.tau_tv)), "barrier": w(spec.w_barrier, barrier), "tail": z,
             "param": w(spec.w_param, param), "param_window": w(spec.w_param_window, param_window),
             "violation": w(spec.w_violation, met.violation_depth)}
+
+
+def margin_barrier(min_margin, spec: TuneSpec):
+    """softplus(5 (level - min_margin) / level), level = spec.barrier_level: about 0 above the
+    level, 5 (level - margin) / level below it; smooth in the margin (any shape)."""
+    return jax.nn.softplus((spec.barrier_level - min_margin) / spec.barrier_level * 5.0)
+
+
+def tail_terms(min_margin, spec: TuneSpec):
+    """(B,) each rollout's share of the tail term, w_tail CVaR_a(barrier): with K =
+    ceil(tail_fraction B) the K rollouts of largest barrier (smallest margin) get w_tail
+    barrier_i B / K, the others 0, so the batch mean of these shares is w_tail times the
+    mean barrier of the worst K. min_margin: (B,). The selection is piecewise constant in
+    the gains, so the gradient is that of the selected rollouts' barriers (a CVaR's
+    subgradient). A weight of 0 gives exact zeros."""
+    B = min_margin.shape[0]
+    if not spec.w_tail:
+        return jnp.zeros((B,), min_margin.dtype)
+    K = max(1, min(B, int(math.ceil(spec.tail_fraction * B - 1e-9))))
+    b = margin_barrier(min_margin, spec)
+    # rank by a finite stand-in (a diverged rollout, margin -inf or nan, ranks first)
+    key = jnp.where(jnp.isfinite(b), b, jnp.finfo(b.dtype).max)
+    _, idx = jax.lax.top_k(jax.lax.stop_gradient(key), K)
+    sel = jnp.zeros((B,), b.dtype).at[idx].set(1.0)
+    return spec.w_tail * jnp.where(sel > 0, b, 0.0) * (B / K)
 
 
 def rollout_cost(terms: dict):
@@ -225,6 +259,7 @@ def make_cost(scn, batch: Batch, spec: TuneSpec, name: str = "nclptc", checkpoin
         window = (tr.record.theta_hat, tr.record.t, spec.window_from + gains.Tc) if spec.w_param_window else None
         terms = jax.vmap(lambda m, th, t, s, w: cost_terms(m, th, t, s, spec, w))(
             tr.metrics, tr.theta_hat_final, batch.theta, batch.theta_scale, window)
+        terms["tail"] = tail_terms(tr.metrics.min_margin, spec)
         return jnp.mean(rollout_cost(terms)), (terms, tr.metrics)
 
     return cost
