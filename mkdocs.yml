@@ -66,6 +66,7 @@ nav:
   - Identification: identification.md
   - Robustness: robustness.md
   - Monte Carlo sweeps: sweeps.md
+  - Certified performance: certify.md
   - Performance: performance.md
   - Developer guide: developer.md
   - API reference: api.md
@@ -79,6 +80,7 @@ nav:
       - Robustness: results/robustness.md
       - Tuning: results/tuning.md
       - Monte Carlo sweeps: results/sweeps.md
+      - Certified performance: results/certify.md
   - Notebooks:
       - notebooks/01_reproduce_paper.ipynb
       - notebooks/02_interval_excitation.ipynb

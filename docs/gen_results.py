@@ -20,6 +20,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+from ncptc_jax.tune.loop import first_reaching  # the FRE at which a tuning curve reaches a cost
+
 ROOT = Path(__file__).resolve().parents[1]
 HEADLINE_BEGIN = "<!-- results:headline -->"
 HEADLINE_END = "<!-- /results -->"
@@ -592,14 +594,6 @@ def gain(v) -> str:
     return "[" + ", ".join(num(x) for x in v) + "]" if isinstance(v, list) else num(v)
 
 
-def first_reaching(curve, target):
-    """The budget (FRE) at which a tuning curve's best held-out cost first is at or below target."""
-    for fre, _, c in curve:
-        if c is not None and target is not None and c <= target * (1 + 1e-12):
-            return fre
-    return None
-
-
 def cost_at(curve, fre):
     """The best held-out cost of a curve once `fre` was spent (the last point at or before it)."""
     out = None
@@ -928,6 +922,66 @@ def page_sweeps(pg: Page) -> dict:
     return heads
 
 
+def page_certify(pg: Page) -> dict:
+    """Every certificate under certify/ (`ncptc certify`), one row each, and the robust tunes."""
+    front(pg, "`ncptc certify`: N fresh rollouts of a config's `[sweep]` distributions and the one-sided 95 % "
+              "Clopper–Pearson bound on P(violation) they give, for the gains a config holds (the paper's, or "
+              "a tune over the same distributions at another seed). What a certificate states and what it "
+              "does not: [certificates](../certify.md).")
+    certs = sorted(rel for rel in pg.manifest if rel.startswith("certify/") and "_certificate_" in rel)
+    rows, heads = [], {}
+    for rel in certs:
+        c = pg.json(rel)
+        mm = c["min_margin"]
+        ident = c.get("identification") or {}
+        pr = c.get("precision") or {}
+        rows.append([f"`{c['config']}`", pg.host_date(rel), c["dtype"], integer(c["n"]), integer(c["violating"]),
+                     integer(c["diverged"]), f"**{num(c['violation_probability_upper_95'], 2)}**",
+                     num(c.get("tracking_ratio")) if c.get("tracking_ratio") is not None else "–",
+                     f"{num(mm['q001'])} / {num(mm['median'])}",
+                     f"{num(ident.get('worst_param_error_final_median'))} / {num(ident.get('worst_param_error_final_q95'))}",
+                     f"{integer(pr.get('changed', 0))} of {integer(pr.get('rows', 0))}",
+                     ", ".join(d["input"] for d in c["violations_follow"][:3]) or "–"])
+        heads[rel] = c
+    if rows:
+        pg.add("## Certificates",
+               table(["config", "host, date", "dtype", "rollouts", "violating", "diverged", "P(violation) ≤ (95 %)",
+                      "tracking ratio", "smallest margin: 0.1 % quantile / median",
+                      "worst parameter error at the end: median / 95th pct.",
+                      "float64 re-run: rows changing status", "violations follow (most)"], rows))
+    for png in sorted(rel for rel in pg.manifest if rel.startswith("certify/") and "_front_" in rel):
+        pg._use(png)
+        case = png.split("/")[1].split("_front")[0].replace("case", "Case ")
+        pg.add(f"## {case}: P(violation) against tracking", f"![{case}'s certified settings](../../benchmarks/results/{png})")
+    tunes = sorted(rel for rel in pg.manifest if rel.startswith("certify/") and rel.endswith(".json")
+                   and "_tune_" in rel)
+    for rel in tunes:
+        t = pg.json(rel)
+        h0 = t["initial"]["heldout"]
+        trows = [["paper's gains", "–", num(h0["cost"]), f"{integer(h0['violating_rollouts'])} of {len(h0['costs'])}",
+                  integer(h0["diverged_rollouts"]), "–"]]
+        for m, r in t["methods"].items():
+            h = r["heldout"]
+            g = r["gains"]
+            trows.append([m, num(r["spent"]), num(h["cost"]), f"{integer(h['violating_rollouts'])} of {len(h['costs'])}",
+                          integer(h["diverged_rollouts"]),
+                          ", ".join(f"{k} {num(v)}" for k, v in g.items())])
+        seed = f" (tuning seed {t['seed']})" if "seed" in t else ""
+        pg.add(f"## The tune behind `{rel.split('/')[-1]}`",
+               f"`{pg.manifest[rel]['command']}`; {pg.host_date(rel)}. Held-out rows of the `[sweep]` "
+               f"distributions{seed}, "
+               f"the robust cost (tracking, barrier and tail terms); selected: **{t['selected_method']}**.",
+               table(["method", "FRE spent", "held-out cost", "violating held-out rollouts", "diverged", "gains"],
+                     trows))
+        png = rel[:-5] + ".png"
+        if png in pg.manifest:
+            pg._use(png)
+            pg.add(f"![the tune's curves](../../benchmarks/results/{png})")
+        for cfg in sorted(r for r in pg.manifest if r.startswith(rel[: rel.index("_tune_")]) and r.endswith(".toml")):
+            pg._use(cfg)
+    return heads
+
+
 PAGES = (("cases", "The paper's cases at the paper's gains", page_cases),
          ("compare_tuned", "Every controller tuned the same way", page_compare_tuned),
          ("excitation", "Exciting references", page_excitation),
@@ -935,7 +989,8 @@ PAGES = (("cases", "The paper's cases at the paper's gains", page_cases),
          ("realtime", "Real-time control", page_realtime),
          ("robustness", "Robustness", page_robustness),
          ("tuning", "Gain tuning: gradients against black boxes", page_tuning),
-         ("sweeps", "Monte Carlo sweeps", page_sweeps))
+         ("sweeps", "Monte Carlo sweeps", page_sweeps),
+         ("certify", "Certified prescribed performance", page_certify))
 
 
 # --------------------------------------------------------------------------- index, headline
@@ -1014,6 +1069,18 @@ def headline(heads: dict) -> str:
             rows.append([f"Case 1 Monte Carlo ({integer(js['rows'])} rollouts of the `[sweep]` table)",
                          f"{integer(s0['violating'])} violating, P(violation) ≤ {num(s0['violation_probability_upper_95'], 2)} "
                          f"(95 %)", link("sweeps")])
+    certs = heads.get("certify", {})
+    for case in ("case1", "case2"):
+        mine = {rel: c for rel, c in certs.items() if rel.startswith(f"certify/{case}_")}
+        paper = [c for rel, c in sorted(mine.items()) if "_paper_" in rel and c.get("tracking_ratio")]
+        tuned = [c for rel, c in mine.items() if "_robust_" in rel]
+        if paper and tuned:
+            best = min(tuned, key=lambda c: c["violation_probability_upper_95"])
+            pa = paper[0]
+            rows.append([f"Case {case[-1]}, {integer(best['n'])} fresh rollouts of its `[sweep]` table: P(violation) ≤ "
+                         "(95 %), paper's gains → tuned over the distribution",
+                         f"{num(pa['violation_probability_upper_95'], 2)} → {num(best['violation_probability_upper_95'], 2)}"
+                         f" (tracking ratio {num(pa['tracking_ratio'])} → {num(best['tracking_ratio'])})", link("certify")])
     return table(["result", "figure", "page"], rows)
 
 

@@ -46,8 +46,8 @@ def tune_gains(cfg, out=None, resume: bool = False, budget: float | None = None,
     `tuned_config`, the selected gains' complete config)."""
     from pathlib import Path
 
-    from ncptc_jax.app.io import JsonCheckpoint, write_tuning
-    from ncptc_jax.tune.loop import run_tuning
+    from ncptc_jax.app.io import JsonCheckpoint
+    from ncptc_jax.tune.loop import run_tuning, write_tuning
 
     ckpt = None if out is None else JsonCheckpoint(Path(out) / "checkpoint.json")
     if ckpt is not None and not resume:

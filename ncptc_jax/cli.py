@@ -277,8 +277,8 @@ def cmd_tune(args):
                               "(forward-rollout equivalents)")
         cfg["tuning"]["budget"] = float(args.budget)
     _warn(cfg, [cfg["controller"]["name"]])
-    from ncptc_jax.app.io import JsonCheckpoint, write_tuning
-    from ncptc_jax.tune.loop import run_tuning
+    from ncptc_jax.app.io import JsonCheckpoint
+    from ncptc_jax.tune.loop import run_tuning, write_tuning
 
     out = Path(args.out)
     ckpt = JsonCheckpoint(out / "checkpoint.json")
@@ -388,7 +388,7 @@ def cmd_certify(args):
                   f"{cert['tracking']['reference']}'s)")
         pr = cert.get("precision")
         if pr and pr["rows"]:
-            print(f"float64 re-run of {pr['rows']} rows (violating and smallest margin): {pr['changed']} change status")
+            print(f"float64 re-run of the {pr['rows']} rows closest to a bound: {pr['changed']} change status")
         print(f"-> {args.out}/certificate.json")
     return 0
 
@@ -542,7 +542,7 @@ def main(argv=None):
                    help="a config whose gains and [tuning] table give the certificate's tracking_ratio (e.g. the "
                         "tracking-only tune's)")
     p.add_argument("--recheck", type=int, default=256,
-                   help="re-run up to this many violating and smallest-margin rows in float64 (0: none)")
+                   help="re-run this many rows, those of smallest |margin|, in float64 (0: none)")
     p.add_argument("--resume", action="store_true", help="continue the certificate in --out")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--host-devices", type=int, default=None,

@@ -168,10 +168,10 @@ def test_a_killed_and_resumed_certificate_equals_an_uninterrupted_one(tmp_path):
     cut = certify.certify(cfg, tmp_path / "cut", n=12, chunk=4, seed=2, recheck=3, progress=False, resume=True)
     drop = lambda c: {k: v for k, v in c.items() if k != "wall_s"}
     assert drop(json.loads(json.dumps(full))) == drop(certify.read_certificate(tmp_path / "cut"))
-    assert cut["n"] == 12 and cut["seed"] == 2 and cut["library_version"] == certify.library_version()
+    assert cut["n"] == 12 and cut["seed"] == 2 and cut["library_version"] == app_sweep.library_version()
     assert cut["config_sha256"] == app_sweep.config_sha256(cfg)
     assert cut["violation_probability_upper_95"] == sim_sweep.violation_upper_bound(cut["violating"], 12)
-    assert cut["precision"]["rows"] >= 3 and cut["distribution"]["e0"] == "box"
+    assert cut["precision"]["rows"] == 3 and cut["distribution"]["e0"] == "box"
     # a resume with another seed is another study: refused, naming the item
     with pytest.raises(ConfigError, match="seed"):
         certify.certify(cfg, tmp_path / "cut", n=12, chunk=4, seed=3, progress=False, resume=True)

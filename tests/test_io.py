@@ -81,7 +81,6 @@ def test_tune_prints_a_diverged_heldout_cost_as_a_dash(tmp_path, monkeypatch, ca
     """`ncptc tune` exits 0 where a method's held-out cost is None (the outputs are already
     written when it prints)."""
     from ncptc_jax import cli
-    from ncptc_jax.app import io
     from ncptc_jax.tune import loop
 
     cli._print_tuning(_tune_result(None), tmp_path)
@@ -91,6 +90,6 @@ def test_tune_prints_a_diverged_heldout_cost_as_a_dash(tmp_path, monkeypatch, ca
     assert "tuned.toml: random (held-out -)" in out
     written = []
     monkeypatch.setattr(loop, "run_tuning", lambda cfg, **kw: _tune_result(None))
-    monkeypatch.setattr(io, "write_tuning", lambda out, res, title="": written.append(out))
+    monkeypatch.setattr(loop, "write_tuning", lambda out, res, title="": written.append(out))
     assert cli.main(["tune", "case1_regulation", "--out", str(tmp_path / "t")]) == 0
     assert written == [tmp_path / "t"] and "(held-out -)" in capsys.readouterr().out

@@ -82,7 +82,7 @@ def test_filtered_identity_along_closed_loop():
     @jax.jit
     def go(p):
         c = rollout.init_carry(scn, p)
-        c, _ = jax.lax.scan(lambda c, _: rollout._step(scn, p, c), c, None, length=scn.steps)
+        c, _ = jax.lax.scan(lambda c, _: rollout.control_step(scn, p, c), c, None, length=scn.steps)
         return c
 
     c = go(p)

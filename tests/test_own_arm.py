@@ -188,7 +188,7 @@ def test_missing_collision_meshes_are_dropped_with_a_warning_naming_the_link(tmp
     p = tmp_path / "arm_c.urdf"
     p.write_text(arm_c_urdf())
     with pytest.warns(urdf.ModelWarning) as rec:
-        m, text, name = arm._model_from(str(p))
+        m, text, name = arm.compile_model(str(p))
     msgs = [str(w.message) for w in rec]
     assert any(s.startswith("link 'base': collision mesh 'package://arm_c/meshes/base.stl' not found") for s in msgs)
     assert any(s.startswith("link 'ee': collision mesh 'meshes/ee.stl' not found") for s in msgs)
@@ -214,7 +214,7 @@ def test_a_collision_mesh_that_exists_is_kept_by_absolute_path(tmp_path, monkeyp
     p = tmp_path / "arm_c.urdf"
     p.write_text(arm_c_urdf())
     with pytest.warns(urdf.ModelWarning) as rec:
-        m, text, _ = arm._model_from(str(p))
+        m, text, _ = arm.compile_model(str(p))
     assert not any("link 'ee'" in str(w.message) for w in rec)  # present: kept
     assert m.nmesh == 1 and str((tmp_path / "meshes" / "ee.stl").resolve()) in text
     monkeypatch.chdir("/")
@@ -438,3 +438,44 @@ def test_chain_on_the_shipped_n_link_arms(tmp_path, name):
     """The shipped models have no joint ranges or torque limits: init's defaults throughout."""
     met, rep = _chain(tmp_path, name)
     _done_when(met, rep, tmp_path)
+
+
+def test_an_mjcf_with_meshes_in_its_meshdir_compiles_from_any_working_directory(tmp_path, monkeypatch):
+    """A model whose meshes sit in `<compiler meshdir="assets">` beside it: the arm and the
+    plant's MjModel (MJX and the real-time loop's C engine compile it through
+    models/mjcf.mj_model_for) load from another working directory, where the kept text
+    alone cannot find the meshes."""
+    import mujoco
+
+    from ncptc_jax.models import arm as arm_mod
+    from ncptc_jax.models.mjcf import mj_model_for
+
+    d = tmp_path / "robot"
+    (d / "assets").mkdir(parents=True)
+    (d / "assets" / "link.obj").write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
+    (d / "arm.xml").write_text("""<mujoco model="meshdir_arm">
+  <compiler meshdir="assets" angle="radian"/>
+  <asset><mesh name="link" file="link.obj"/></asset>
+  <worldbody>
+    <body name="l1" pos="0 0 0.1">
+      <joint name="j1" type="hinge" axis="0 0 1" damping="0.1"/>
+      <inertial pos="0.1 0 0" mass="1" diaginertia="0.01 0.01 0.002"/>
+      <geom type="mesh" mesh="link" contype="0" conaffinity="0"/>
+      <body name="l2" pos="0.2 0 0">
+        <joint name="j2" type="hinge" axis="0 1 0" damping="0.1"/>
+        <inertial pos="0.1 0 0" mass="0.5" diaginertia="0.005 0.005 0.001"/>
+        <geom type="mesh" mesh="link" contype="0" conaffinity="0"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+""")
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    arm = arm_mod.load_arm(str(d / "arm.xml"))
+    assert arm.n == 2 and arm.path == str((d / "arm.xml").resolve())
+    with pytest.raises(ValueError):  # the text alone, away from its folder: the meshes are not found
+        mujoco.MjModel.from_xml_string(arm.xml)
+    m = mj_model_for({"arm": {"kind": "mjcf"}, "run": {"dt": 0.001}}, None, arm)
+    assert m.nv == 2 and m.nmesh == 1 and m.opt.timestep == 0.001

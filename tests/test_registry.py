@@ -75,6 +75,14 @@ def test_unknown_controller_is_a_config_error_naming_the_allowed():
         registry.register(registry.ControllerEntry(name="learning", summary="", section={}, build=None, tuning=None))
 
 
+def test_every_tuning_map_is_a_tuning_map():
+    """Every registered controller's tuning map has what the tuner asks of one
+    (registry.TuningMap); a map without caps gives ()."""
+    for name in registry.names():
+        assert isinstance(registry.get(name).tuning, registry.TuningMap), name
+    assert registry.MultiplierTuning(("k",)).caps_for(None, tuner.TuneSpec()) == ()
+
+
 def test_no_builder_reads_another_controllers_table():
     """Each controller builds from its own table: removing every other controller's table
     from the validated config changes nothing in its gains."""

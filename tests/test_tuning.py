@@ -274,9 +274,12 @@ def test_k_acts_only_through_omega_k_and_tune_k_false_holds_it():
     with pytest.raises(ConfigError, match="tuning.tune_k"):
         loop.setup(_baseline_cfg("slotine_li", tune_k=False))
     ck = MemoryCheckpoint()  # a checkpoint of the six-variable map (as run_tuning writes it, test_budget_accounting_adds_up)
-    ck.state = {"version": loop.STATE_VERSION, "methods": {}, "variables": [[k, 1] for k in sorted(u1)]}
-    with pytest.raises(ConfigError, match=re.escape("--resume")):
-        loop.run_tuning(tiny_cfg(K, tune_k=False), checkpoint=ck, resume=True)
+    held = tiny_cfg(K, tune_k=False)  # under the held-k run's key otherwise, so that only the variables differ
+    six = [[k, 1] for k in sorted(u1)]
+    ck.state = {"version": loop.STATE_VERSION, "methods": {}, "variables": six,
+                "key": {**loop.resume_key(held, held["tuning"]["budget"]), "variables": six}}
+    with pytest.raises(ConfigError, match=re.escape("--resume") + ".*variables = .*tuning.tune_k"):
+        loop.run_tuning(held, checkpoint=ck, resume=True)
 
 
 def test_diagonal_gamma_is_nclptcs_and_a_gamma_list_must_match_the_parameters():
@@ -588,7 +591,7 @@ def test_resume_equals_uninterrupted(tiny_run, stop_after):
 def test_selection_and_the_written_outputs(tiny_run, tmp_path):
     import tomllib
 
-    from ncptc_jax.app.io import write_tuning
+    from ncptc_jax.tune.loop import write_tuning
 
     cfg, res, _ = tiny_run
     train = {m: (np.inf if r["train_cost"] is None else r["train_cost"]) for m, r in res["methods"].items()}

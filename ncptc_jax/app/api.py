@@ -68,7 +68,7 @@ def run_metrics(cfg, b, traj):
     """metrics.json content of a rollout of the built run (trajectory as numpy)."""
     scn = b.scenario
     # the payload change happens only if a control step t_k = k dt (k < steps, in the run's
-    # dtype, as rollout._step compares) reaches payload_time
+    # dtype, as rollout.control_step compares) reaches payload_time
     dt_ = np.dtype(b.dtype)
     last = np.asarray(scn.steps - 1, dt_) * np.asarray(scn.dt, dt_)
     pt = b.payload_time if b.theta_after is not None and last >= np.asarray(b.payload_time, dt_) else float("inf")

@@ -21,6 +21,9 @@ from ncptc_jax.controllers.registry import (GAIN, GAIN0, GAIN_MAX, INF, LAM_MAX,
 from ncptc_jax.controllers.registry import rng as _rng
 from ncptc_jax.laws import learning, ppf
 
+# the tuning methods (tune/search.py), in the order `ncptc tune` runs them by default
+TUNING_METHODS = ("gradient", "random", "cma_es")
+
 # ----------------------------------------------------------------------------- schema
 # A field spec: (kind, default, constraint) or a registry.Field (the same three and a doc
 # line). kind: 'float' | 'int' | 'str' | 'bool' | 'vec_n' (float or list of n floats) |
@@ -132,7 +135,7 @@ COMMON: dict[str, dict[str, tuple]] = {
         # training rollout is 1, a gradient of the batch B x its measured cost ratio
         "budget": ("float", 1280.0, _rng(1.0, 1e9)), "batch": ("int", 8, _rng(1, 1 << 20)),
         "heldout": ("int", 16, _rng(1, 1 << 20)),
-        "methods": ("any", ["gradient", "random", "cma_es"], None),
+        "methods": ("any", list(TUNING_METHODS), None),
         # the gradient tuner: screening points (scrambled Sobol, box of half-width
         # screen_radius in the tuning map's log coordinates), then adam from the best
         # `starts` at once, halving them every `rung` iterations
@@ -390,15 +393,15 @@ def arm_dof(raw: dict) -> int:
 
 
 def load_model(field: str, model: str):
-    """(MjModel, text, name) of a model source (models/arm.py: _model_from), with every
+    """(MjModel, text, name) of a model source (models/arm.py: compile_model), with every
     problem as a ConfigError naming `field`: a missing or unreadable file, MuJoCo's compile
     error, or what is out of scope (models/urdf.py: ModelError, whose message names the
     joint or link)."""
-    from ncptc_jax.models.arm import _model_from
+    from ncptc_jax.models.arm import compile_model
     from ncptc_jax.models.urdf import ModelError
 
     try:
-        return _model_from(model)
+        return compile_model(model)
     except FileNotFoundError as exc:
         raise ConfigError(field, str(exc)) from None
     except OSError as exc:  # a folder, permissions, a name too long, ...
@@ -633,9 +636,6 @@ def _check_sweep(c: dict) -> None:
                 raise ConfigError(f"sweep.gains.{name}.{path}", "must be a range [lo, hi]")
             norm[name][path] = rr
     sw["gains"] = norm
-
-
-TUNING_METHODS = ("gradient", "random", "cma_es")
 
 
 MAX_SURROGATE_STAGES = 8

@@ -17,7 +17,7 @@ def subplots(nrows: int = 1, ncols: int = 1, *, figsize=None, **kw):
     return fig, fig.subplots(nrows, ncols, **kw)
 
 
-def _save(fig, path):
+def save_png(fig, path):
     """Lay the figure out and write it as PNG (110 dpi), atomically."""
     fig.tight_layout()
     atomic_savefig(fig, path, dpi=110)
@@ -38,7 +38,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
         a.legend(loc="upper right", fontsize=8)
     ax[-1, 0].set_xlabel("t [s]")
     ax[0, 0].set_title(f"{title} tracking errors and performance bounds")
-    _save(fig, outdir / "errors.png")
+    save_png(fig, outdir / "errors.png")
 
     th, theta = arrs["theta_hat"], arrs["theta"]
     th = th[:, :len(theta)] if th.shape[1] > len(theta) else th  # learning.bias_terms: the arm's part
@@ -56,13 +56,13 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
             a.axhline(theta[i], color="k", ls="--", lw=0.8, label="true")
             a.set_title(param_names[i] if i < len(param_names) else f"theta{i + 1}", fontsize=8)
         ax[0, 0].legend(fontsize=7)
-        _save(fig, outdir / "parameters.png")
+        save_png(fig, outdir / "parameters.png")
         fig, a = subplots(figsize=(7, 2.8))
         a.plot(t, np.linalg.norm(th, axis=1), label="||theta_hat||")
         a.axhline(np.linalg.norm(theta), color="k", ls="--", lw=0.8, label="||theta||")
         a.set_xlabel("t [s]")
         a.legend()
-        _save(fig, outdir / "theta_norm.png")
+        save_png(fig, outdir / "theta_norm.png")
         _param_errors_figure(t, th, theta, param_names, outdir / "param_errors.png", title)
 
     fig, ax = subplots(n, 1, figsize=(7, 2.2 * n), sharex=True, squeeze=False)
@@ -70,7 +70,7 @@ def run_figures(arrs: dict, outdir, param_names, title=""):
         ax[j, 0].plot(t, arrs["tau"][:, j])
         ax[j, 0].set_ylabel(f"tau{j + 1} [N m]")
     ax[-1, 0].set_xlabel("t [s]")
-    _save(fig, outdir / "torques.png")
+    save_png(fig, outdir / "torques.png")
 
 
 def _param_errors_figure(t, th, theta, param_names, path, title=""):
@@ -99,7 +99,7 @@ def _param_errors_figure(t, th, theta, param_names, path, title=""):
     a.set_ylabel("|theta_hat_i - theta_i| / s_i")
     a.set_title(f"{title} per-parameter relative error, s_i = max(|theta_i|, 1e-3 max_j |theta_j|)", fontsize=9)
     a.legend(fontsize=7, ncol=2 if 8 < m <= 16 else 1, loc="center left", bbox_to_anchor=(1.01, 0.5))
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def comparison_figures(runs: dict, outdir):
@@ -129,7 +129,7 @@ def comparison_figures(runs: dict, outdir):
     ax[0, 0].legend(fontsize=7, ncol=3)
     ax[-1, 0].set_xlabel("t [s]")
     ax[-1, 1].set_xlabel("t [s]")
-    _save(fig, outdir / "errors_all.png")
+    save_png(fig, outdir / "errors_all.png")
 
     fig, a = subplots(figsize=(8, 3))
     for name, r in runs.items():
@@ -139,7 +139,7 @@ def comparison_figures(runs: dict, outdir):
     a.set_xlabel("t [s]")
     a.set_ylabel("||theta_hat||")
     a.legend(fontsize=8)
-    _save(fig, outdir / "theta_norm_all.png")
+    save_png(fig, outdir / "theta_norm_all.png")
 
     k = len(runs)
     fig, ax = subplots(k, n, figsize=(4 * n, 1.9 * k), sharex=True, squeeze=False)
@@ -147,7 +147,7 @@ def comparison_figures(runs: dict, outdir):
         for j in range(n):
             ax[i, j].plot(t, r["tau"][:, j], lw=0.8)
             ax[i, j].set_title(f"{name}: tau{j + 1}", fontsize=8)
-    _save(fig, outdir / "torques_all.png")
+    save_png(fig, outdir / "torques_all.png")
 
 
 def latency_figure(lat_us, period_us, path, title=""):
@@ -170,7 +170,7 @@ def latency_figure(lat_us, period_us, path, title=""):
     ax[1].set_xlabel("t [s]")
     ax[1].set_ylabel("compute time [us]")
     fig.suptitle(title, fontsize=9)
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def tuning_curves_figure(curves: dict, path, title=""):
@@ -193,7 +193,7 @@ def tuning_curves_figure(curves: dict, path, title=""):
         a.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def heldout_spread_figure(results: dict, path, title=""):
@@ -226,4 +226,4 @@ def heldout_spread_figure(results: dict, path, title=""):
     a.set_ylabel("held-out cost per rollout")
     a.legend(fontsize=8)
     a.set_title(title + ("; " if title else "") + "mean ± std, min–max, rollouts violating / held-out", fontsize=8)
-    _save(fig, path)
+    save_png(fig, path)

@@ -1,7 +1,8 @@
 """Atomic result files: write to a temporary file in the same folder, fsync, rename.
 A crash never leaves a half-written file under the final name. `to_toml` is the one TOML
 writer of the library's configs (tune, excite, compare-tuned; `ncptc init` formats its
-values through `toml_data` too)."""
+values through `toml_data` too). It imports nothing from the library, so every module may
+use it."""
 from __future__ import annotations
 
 import io as _io
@@ -148,15 +149,3 @@ class JsonCheckpoint:
 
     def clear(self) -> None:
         self.path.unlink(missing_ok=True)
-
-
-def write_tuning(out, result: dict, title: str = "") -> None:
-    """A tune's outputs in the folder `out`: tuned.toml (result['tuned_config']),
-    figures/tuning_curves.png, and tuning.json (the rest of the result; written last, so
-    that its presence marks a complete run)."""
-    from ncptc_jax.app.figures import tuning_curves_figure
-
-    out = Path(out)
-    atomic_write_text(out / "tuned.toml", to_toml(result["tuned_config"]))
-    tuning_curves_figure(result["curves"], out / "figures" / "tuning_curves.png", title=title)
-    atomic_write_json(out / "tuning.json", {k: v for k, v in result.items() if k != "tuned_config"})

@@ -134,15 +134,17 @@ content_sha256 = config_sha256
 
 
 def library_version() -> str:
-    """The installed ncptc-jax version (the package's own where it is not installed)."""
+    """The installed ncptc-jax version (where it is not installed, a checkout on sys.path
+    without metadata: the version its pyproject.toml declares)."""
     try:
         from importlib.metadata import version
 
         return version("ncptc-jax")
     except Exception:  # noqa: BLE001 - a checkout on sys.path without metadata
-        import ncptc_jax
+        import tomllib
 
-        return ncptc_jax.__version__
+        pyproject = Path(__file__).resolve().parents[2] / "pyproject.toml"
+        return tomllib.loads(pyproject.read_text())["project"]["version"]
 
 
 def sweep_config(sweep_dir):
@@ -536,9 +538,7 @@ def worst_runs(plan: Plan, table, count: int, seed: int) -> list:
     order = np.argsort(mm, kind="stable")[:count]
     idx = np.asarray(t.column("index").to_numpy(), np.int64)[order]
     steps = plan.built.scenario.steps
-    R = max(1, steps // 1000)
-    while steps % R:
-        R -= 1
+    R = rollout.record_every_for(steps, steps // 1000)
     _, p, scn = row_rollout(plan, idx, seed, record_every=R)
     tr = jax.tree_util.tree_map(np.asarray, rollout.make_rollout(scn, batched=True)(p))
     r = tr.record

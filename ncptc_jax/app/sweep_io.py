@@ -266,7 +266,7 @@ def sweep_figures(table, n: int, outdir, worst=None, title: str = "") -> list[Pa
     rollouts' errors against their bounds. Returns the files written."""
     import pyarrow.compute as pc
 
-    from ncptc_jax.app.figures import _save, subplots
+    from ncptc_jax.app.figures import save_png, subplots
 
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
@@ -293,7 +293,7 @@ def sweep_figures(table, n: int, outdir, worst=None, title: str = "") -> list[Pa
     if title:
         fig.suptitle(title, fontsize=9)
     path = outdir / "histograms.png"
-    _save(fig, path)
+    save_png(fig, path)
     files.append(path)
     if worst:
         for c, runs in worst.items():
@@ -312,6 +312,6 @@ def sweep_figures(table, n: int, outdir, worst=None, title: str = "") -> list[Pa
             ax[0, 0].set_title(f"{c}: the {len(runs)} rollouts of smallest margin, errors and bounds (dashed)")
             ax[-1, 0].set_xlabel("t [s]")
             path = outdir / f"worst_{c}.png"
-            _save(fig, path)
+            save_png(fig, path)
             files.append(path)
     return files

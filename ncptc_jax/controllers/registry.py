@@ -12,7 +12,7 @@ An entry holds everything the rest of the library needs to know about a controll
   pytree from its validated table.
 * `tuning`: its tunable gains, the map from unconstrained variables u to gains that keep
   the controller's constraints at every iterate, and how tuned values are written back to
-  a config (`MultiplierTuning` for the common case; NCLPTC has its own).
+  a config: a `TuningMap` (`MultiplierTuning` for the common case; NCLPTC has its own).
 * `uses_learning`: True if it needs the `[learning]` table (the filtered regressor and the
   excitation window); `check` and `warnings`: relations between its fields, checked by
   `ncptc validate` before anything is compiled; `time_bound`: a predefined bound on the
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Protocol, runtime_checkable
 
 import jax.numpy as jnp
 import numpy as np
@@ -109,6 +109,38 @@ class BuildContext(NamedTuple):
 
 
 # ----------------------------------------------------------------------------- tuning maps
+@runtime_checkable
+class TuningMap(Protocol):
+    """What the tuner (tune/tuner.py, tune/loop.py) asks of a controller's tuning map: the
+    map from unconstrained variables u (a dict of arrays, by name) to the controller's
+    gains, keeping its constraints at every u. `spec` is the tuner's TuneSpec.
+
+    names: every name u may hold;  names_for(spec): the names of u under `spec`;
+    caps_for(gains, spec): TuneSpec.caps for these configured gains (() where the map has
+    no caps);  init_u(gains, spec): the u that reproduces the configured gains;
+    constrained(u, spec): the tuned values {name: value} at u;  apply(gains, u, spec): the
+    gains pytree with u applied (traced);  margins(u, spec): (omega_margin, iota_margin),
+    (None, None) without a predefined-time constraint;  write_config(raw, values, name,
+    section): `raw` (a parsed TOML dict, changed in place and returned) with the tuned
+    `values` written back."""
+
+    names: tuple[str, ...]
+
+    def names_for(self, spec) -> tuple: ...
+
+    def caps_for(self, gains, spec) -> tuple: ...
+
+    def init_u(self, gains, spec) -> dict: ...
+
+    def constrained(self, u, spec) -> dict: ...
+
+    def apply(self, gains, u, spec): ...
+
+    def margins(self, u, spec) -> tuple: ...
+
+    def write_config(self, raw: dict, values: dict, name: str, section: dict) -> dict: ...
+
+
 class MultiplierTuning:
     """The common tuning map: each named positive gain g of the controller's gains pytree is
     g_0 exp(u_g), a multiplier of its configured value (all joints together), so positivity
@@ -121,6 +153,10 @@ class MultiplierTuning:
     def names_for(self, spec) -> tuple:
         """The names of u under `spec`: every named gain (a baseline holds none fixed)."""
         return self.names
+
+    def caps_for(self, gains, spec) -> tuple:
+        """(): a multiplier has no cap."""
+        return ()
 
     def init_u(self, gains, spec) -> dict:
         return {k: 0.0 for k in self.names}
@@ -158,7 +194,7 @@ class ControllerEntry:
     summary: str
     section: dict
     build: Callable[[BuildContext, dict], tuple[Any, Any]]
-    tuning: Any
+    tuning: TuningMap
     uses_learning: bool = False
     check: Callable[[dict, dict], None] | None = None
     warnings: Callable[[dict, dict], list[str]] | None = None

@@ -94,6 +94,9 @@ class MJCFArm:
     param_names_full: tuple
     qpos0: np.ndarray
     tree: spatial.Tree
+    # the MJCF file the text was read from (None: inline text or a prepared URDF), so that a
+    # plant compiles it where its includes, meshdir and assets resolve (models/mjcf.py)
+    path: str | None = None
 
     # Compared and hashed by content, so that two loads of the same model are one static
     # structure and share one compiled executable (jit's static arguments, lru caches):
@@ -323,7 +326,7 @@ def check_supported(m: mujoco.MjModel) -> None:
         raise urdf.ModelError("option", "fluid forces (density, viscosity) are not in the library's model")
 
 
-def _model_from(source):
+def compile_model(source):
     """(MjModel, text, name) of a model source: a shipped name, an MJCF or URDF path, or
     inline MJCF / URDF text. URDF goes through `urdf.prepare` (checked, absent collision
     meshes dropped with a warning, fixed joints fused) and `text` is the prepared URDF, which
@@ -406,7 +409,9 @@ def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
     """Build an MJCFArm from a shipped model name ('vp6242', 'panda', 'two_link',
     'three_link'), an MJCF or URDF path, or an MJCF or URDF string. Hinge and slide joints;
     at most one joint per body (ModelError, naming the element, otherwise)."""
-    m, xml, name = _model_from(source)
+    m, xml, name = compile_model(source)
+    src = model_path(source)
+    path = str(src.resolve()) if src is not None and not urdf.is_urdf_text(xml) else None
     parent, jdof, jtype, jaxis, jpos, bpos, brot = [], [], [], [], [], [], []
     for b in range(1, m.nbody):
         parent.append(int(m.body_parentid[b]))
@@ -445,7 +450,7 @@ def load_arm(source, rtol: float = 1e-8) -> MJCFArm:
     proto = MJCFArm(xml, name, n, tuple(parent), np.array(bpos), np.array(brot), tuple(jdof), tuple(jtype),
                     np.array(jaxis), np.array(jpos), np.array(m.opt.gravity), theta_full,
                     np.arange(len(theta_full)), np.eye(len(theta_full)), theta_full, tuple(names),
-                    np.array(m.qpos0), tree)
+                    np.array(m.qpos0), tree, path)
     with jax.enable_x64(True):  # rank decisions in float64 whatever the run's dtype
         idx, M = base_parameters(proto.full_regressor, len(theta_full), n, np.random.default_rng(0), rtol=rtol)
     return dataclasses.replace(proto, base_idx=idx, base_map=M, theta_base=M @ theta_full)

@@ -13,7 +13,7 @@ Where each figure comes from:
 * speed limit: URDF `<limit velocity>` only (MJCF has no joint speed limit);
 * home pose: the keyframe named "home", else the model's first keyframe.
 
-Everything is read from the model MuJoCo compiled (models/arm.py: `_model_from`, which
+Everything is read from the model MuJoCo compiled (models/arm.py: `compile_model`, which
 refuses what is out of scope with a ModelError naming the element), plus, for URDF, the
 limits MuJoCo does not keep (models/urdf.py: `limits`).
 """
@@ -89,8 +89,8 @@ def _actuator_limits(m: mujoco.MjModel):
 def describe(source) -> ModelSpec:
     """The ModelSpec of a model source (a shipped name, an MJCF or URDF path, inline text).
     ModelError (naming the element) for what is out of scope, FileNotFoundError for a
-    missing file (models/arm.py: _model_from)."""
-    m, text, name = arm._model_from(source)
+    missing file (models/arm.py: compile_model)."""
+    m, text, name = arm.compile_model(source)
     fmt = "urdf" if urdf.is_urdf_text(text) else "mjcf"
     ul = urdf.limits(text) if fmt == "urdf" else {}
     act = _actuator_limits(m)

@@ -21,7 +21,10 @@ def mj_model_for(cfg, phys, arm=None) -> mujoco.MjModel:
     if cfg["arm"]["kind"] == "two_link":
         m = mujoco.MjModel.from_xml_string(two_link.mjcf(phys))
     else:
-        m = mujoco.MjModel.from_xml_string(arm.xml)  # MJCF, or the prepared URDF (models/urdf.py)
+        # an MJCF file from its path (its includes, meshdir and assets resolve beside it, from any
+        # working directory); inline MJCF and the prepared URDF (models/urdf.py) from the text
+        path = getattr(arm, "path", None)
+        m = (mujoco.MjModel.from_xml_path(path) if path else mujoco.MjModel.from_xml_string(arm.xml))
         # the controllers' torques enter as qfrc_applied; the model's own actuators are off
         # (a position servo of a robot description would pull its joint towards ctrl = 0)
         m.opt.disableflags |= (mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT

@@ -34,11 +34,12 @@ constraint the plants run without (a `ModelWarning` says so). URDF has no rotor 
 """
 from __future__ import annotations
 
-import math
 import re
 import warnings
 import xml.etree.ElementTree as ET
 from pathlib import Path
+
+from ncptc_jax.models.numbers import finite_or_none
 
 
 class ModelError(ValueError):
@@ -222,7 +223,7 @@ def _num(el, key):
         x = float(el.get(key))
     except ValueError:
         return None
-    return x if math.isfinite(x) else None
+    return finite_or_none(x)
 
 
 def limits(text: str) -> dict:

@@ -7,16 +7,12 @@ import math
 import numpy as np
 
 from ncptc_jax.laws import learning
-
-
-def _finite_or_none(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
+from ncptc_jax.models.numbers import finite_or_none
 
 
 def _finite_list(xs):
     """Per-joint values as floats, None where not finite (a diverged run)."""
-    return [_finite_or_none(v) for v in np.asarray(xs).reshape(-1)]
+    return [finite_or_none(v) for v in np.asarray(xs).reshape(-1)]
 
 
 def settle_time(t, e, lo_inf, hi_inf):
@@ -136,17 +132,17 @@ def compute(traj, theta, horizon, Tf_bound, d_lo, d_hi, chi_inf, learns=True, pa
     e = np.asarray(r.q) - np.asarray(r.q_d)
     out = {
         "diverged": bool(int(m.nonfinite) > 0),
-        "divergence_time": _finite_or_none(m.first_nonfinite),
+        "divergence_time": finite_or_none(m.first_nonfinite),
         "ppb_violations": int(m.violations),
-        "ppb_first_violation": _finite_or_none(m.first_violation),
-        "ppb_min_margin": float(m.min_margin) if math.isfinite(float(m.min_margin)) else None,
+        "ppb_first_violation": finite_or_none(m.first_violation),
+        "ppb_min_margin": finite_or_none(m.min_margin),
         **_reentry(m, dt),
         "settle_time": settle_time(t, e, np.asarray(d_lo) * chi_inf, np.asarray(d_hi) * chi_inf),
         "rmse": _finite_list(np.sqrt(np.asarray(m.ise) / horizon)),
         "iae": _finite_list(m.iae),
-        "Tf_bound": None if Tf_bound is None else _finite_or_none(Tf_bound),
-        "ie_time": _finite_or_none(m.ie_time),
-        "lambda_min_final": _finite_or_none(np.asarray(r.lambda_min)[-1]),
+        "Tf_bound": None if Tf_bound is None else finite_or_none(Tf_bound),
+        "ie_time": finite_or_none(m.ie_time),
+        "lambda_min_final": finite_or_none(np.asarray(r.lambda_min)[-1]),
         "tau_peak": _finite_list(m.tau_peak),
         "tau_tv": _finite_list(np.asarray(m.tau_tv) / horizon),
         "effort": _finite_list(m.effort),

@@ -126,6 +126,15 @@ class Scenario:
     delay: int = 0
 
 
+def record_every_for(steps: int, at_most: int) -> int:
+    """The largest record_every that divides `steps` and is at most max(1, at_most) (a
+    Scenario's steps must be a multiple of its record_every)."""
+    every = max(1, min(int(at_most), int(steps)))
+    while steps % every:
+        every -= 1
+    return every
+
+
 class _Carry(NamedTuple):
     t: jax.Array
     k: jax.Array
@@ -184,7 +193,9 @@ def init_metrics(n, dtype) -> Metrics:
                    band_last_outside=jnp.full((n,), -jnp.inf, dtype))
 
 
-def _step(scn: Scenario, p: RolloutParams, c: _Carry):
+def control_step(scn: Scenario, p: RolloutParams, c: _Carry):
+    """One control step of the closed loop from carry `c` (init_carry's): (the next carry,
+    this step's Record sample). Pure; `rollout` scans it scn.steps times."""
     plant, ctrl, dt = scn.plant, scn.controller, scn.dt
     q, qd = plant.observe(c.plant)
     key, kq, kv = jax.random.split(c.key, 3)
@@ -273,14 +284,14 @@ def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1, checkpoint: int = 
     chunks = scn.steps // scn.record_every
 
     def inner(c, _):
-        return _step(scn, p, c)
+        return control_step(scn, p, c)
 
     def silent(c, _):
-        return _step(scn, p, c)[0], None
+        return control_step(scn, p, c)[0], None
 
     def outer(c, _):
         # the chunk's first step is recorded; the other record_every - 1 store nothing
-        c, rec = _step(scn, p, c)
+        c, rec = control_step(scn, p, c)
         c, _ = jax.lax.scan(silent, c, None, length=scn.record_every - 1, unroll=unroll)
         return c, rec
 
@@ -288,7 +299,7 @@ def rollout(scn: Scenario, p: RolloutParams, unroll: int = 1, checkpoint: int = 
     if scn.record_every == 1:
         cT, rec = nested_scan(inner, c0, scn.steps, checkpoint, unroll)
     elif chunks == 1:  # one sample (the tuner's rollouts): the first step, then the silent rest
-        c1, rec = _step(scn, p, c0)
+        c1, rec = control_step(scn, p, c0)
         rec = jax.tree_util.tree_map(lambda x: x[None], rec)
         cT, _ = nested_scan(silent, c1, scn.steps - 1, checkpoint, unroll)
     else:

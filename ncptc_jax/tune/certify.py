@@ -13,7 +13,8 @@ and a summary of it, `certificate.json`:
   violation), from the number of violating rollouts among N independent draws; with none,
   1 - 0.05^(1/N), 3.0e-5 at N = 10^5;
 * the smallest margin's quantiles, the inputs the violations follow (`violation_split`),
-  the worst parameter error at the end (learning controllers);
+  the worst parameter error at the end of the rollout, t = horizon (learning controllers;
+  the sweep's streaming metrics keep no earlier window);
 * what a reader needs to reproduce or reject it: the config's content hash, the library
   version, the distribution table as written, N, the seed, the dtype and device;
 * where a tune over the same distributions chose the gains (tuning.distribution = 'sweep'),
@@ -23,9 +24,9 @@ and a summary of it, `certificate.json`:
 * with a reference config (`reference`), `tracking_ratio`: the certified gains' tracking cost
   over the reference's on the reference's nominal held-out batch (its [tuning] table,
   initial-error and payload spreads only, tracking terms: `nominal_tracking_cost`);
-* `precision`: the violating rows and the rows of smallest margin re-run in float64 from the
-  same inputs, and how many change status (a bound is stated in the sweep's dtype; rows
-  within rounding of a bound can change status with the precision).
+* `precision`: the rows whose smallest margin is closest to 0 re-run in float64 from the same
+  inputs, and how many change status (a bound is stated in the sweep's dtype; rows within
+  rounding of a bound can change status with the precision).
 
 What it states is a property of the distribution as written, not of the world: a range left
 out of [sweep] is held at its configured value in every rollout (docs/certify.md).
@@ -49,18 +50,6 @@ CERTIFICATE_VERSION = 1
 CONFIDENCE = 0.95
 MARGIN_QUANTILES = (("min", 0.0), ("q0001", 1e-4), ("q001", 1e-3), ("q01", 0.01), ("q05", 0.05),
                     ("median", 0.5))
-
-
-def library_version() -> str:
-    """The installed ncptc-jax version (the package's own where it is not installed)."""
-    try:
-        from importlib.metadata import version
-
-        return version("ncptc-jax")
-    except Exception:  # noqa: BLE001 - a checkout on sys.path without metadata
-        import ncptc_jax
-
-        return ncptc_jax.__version__
 
 
 def check_seed(cfg, seed: int) -> None:
@@ -131,19 +120,52 @@ def with_gains_of(ref, cfg, name: str) -> dict:
     return out
 
 
-def precision_check(cfg, name: str, table, seed: int, rows: np.ndarray, chunk: int = 64) -> dict:
+def precision_check(cfg, name: str, table, seed: int, rows: np.ndarray, out=None, chunk: int = 64) -> dict:
     """The rows `rows` re-run in float64 from their inputs as the sweep drew them (in the
-    sweep's dtype, then cast): how many change their violating status. Each row runs alone
-    in a batch of `chunk` (the sweep's scenario, one recorded sample)."""
+    sweep's dtype, then cast): how many change their violating status. The rows run `chunk`
+    at a time (the sweep's scenario, one recorded sample). float64 is switched on only
+    before anything is traced: where this process runs without it, the rows are re-run in a
+    child process (`python -m ncptc_jax.tune.certify`) that reads the config from the sweep
+    folder `out`."""
+    import jax
+
+    rows = np.asarray(rows, np.int64)
+    if rows.size == 0:
+        return {"rows": 0, "changed": 0, "changed_rows": []}
+    if jax.config.jax_enable_x64:
+        v64 = float64_violations(cfg, name, seed, rows, chunk)
+    else:
+        import os
+        import subprocess
+        import sys
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            src, dst = Path(tmp) / "rows.json", Path(tmp) / "v64.json"
+            src.write_text(json.dumps({"name": name, "seed": int(seed), "rows": rows.tolist(), "chunk": chunk}))
+            env = dict(os.environ, JAX_ENABLE_X64="1")
+            subprocess.run([sys.executable, "-m", "ncptc_jax.tune.certify", str(out), str(src), str(dst)],
+                           check=True, env=env)
+            v64 = np.asarray(json.loads(dst.read_text()), bool)
+    index = np.asarray(table.column("index").to_numpy(), np.int64)
+    v_tab = np.asarray(table.column("ppb_violations").to_numpy(), np.int64) > 0
+    where = {int(k): i for i, k in enumerate(index)}
+    v32 = np.asarray([v_tab[where[int(k)]] for k in rows])
+    changed = rows[v32 != v64]
+    return {"rows": int(rows.size), "changed": int(changed.size), "changed_rows": changed.tolist(),
+            "violating_in_float64": int(v64.sum()), "violating_in_sweep_dtype": int(v32.sum())}
+
+
+def float64_violations(cfg, name: str, seed: int, rows: np.ndarray, chunk: int = 64) -> np.ndarray:
+    """(len(rows),) bool: whether each row, its inputs drawn as the sweep drew them (in the
+    config's dtype) and cast to float64, leaves a bound in a float64 rollout. Needs float64
+    on (jax_enable_x64) before anything was traced."""
     import jax
     import jax.numpy as jnp
 
     from ncptc_jax.sim import rollout
     from ncptc_jax.sim import sweep as sim_sweep
 
-    rows = np.asarray(rows, np.int64)
-    if rows.size == 0:
-        return {"rows": 0, "changed": 0, "changed_rows": []}
     plan = app_sweep.make_plan(cfg, name)
     c64 = copy.deepcopy(cfg)
     c64["run"] = dict(c64["run"], dtype="float64")
@@ -163,14 +185,7 @@ def precision_check(cfg, name: str, table, seed: int, rows: np.ndarray, chunk: i
         idx = rows[i:i + chunk]
         pad = np.concatenate([idx, np.full(chunk - idx.size, idx[-1])])
         v64.append(np.asarray(f(jnp.asarray(pad, jnp.int32)))[: idx.size])
-    v64 = np.concatenate(v64) > 0
-    index = np.asarray(table.column("index").to_numpy(), np.int64)
-    v_tab = np.asarray(table.column("ppb_violations").to_numpy(), np.int64) > 0
-    where = {int(k): i for i, k in enumerate(index)}
-    v32 = np.asarray([v_tab[where[int(k)]] for k in rows])
-    changed = rows[v32 != v64]
-    return {"rows": int(rows.size), "changed": int(changed.size), "changed_rows": changed.tolist(),
-            "violating_in_float64": int(v64.sum()), "violating_in_sweep_dtype": int(v32.sum())}
+    return np.concatenate(v64) > 0
 
 
 def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int | None = None,
@@ -181,8 +196,9 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
 
     n, seed, chunk: the sweep's (default sweep.n, sweep.seed, sweep.chunk); reference: a
     loaded config whose gains and [tuning] table define `tracking_ratio` (None: no ratio);
-    recheck: at most this many rows (the violating ones first, then those of smallest
-    margin, at least 10 of them) re-run in float64 (`precision_check`; 0: none). on_chunk:
+    recheck: this many rows, those whose smallest margin is closest to 0 on either side
+    (the ones a change of precision can move across a bound), re-run in float64
+    (`precision_check`; 0: none). on_chunk:
     as run_sweep's (tests interrupt there). ConfigError before any compilation for a seed
     that overlaps the tune's rows (`check_seed`), a reference of another arm, or a resume of
     another study."""
@@ -214,7 +230,7 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
     plan = app_sweep.make_plan(cfg, name)
     inputs = [c for c in plan.spec.input_columns() if c in table.column_names]
     cert = {
-        "certificate_version": CERTIFICATE_VERSION, "library_version": library_version(),
+        "certificate_version": CERTIFICATE_VERSION, "library_version": app_sweep.library_version(),
         "config": cfg.get("_path"), "config_sha256": app_sweep.content_sha256(cfg), "controller": name,
         "distribution": copy.deepcopy((cfg.get("_raw") or {}).get("sweep", {})),
         "n": N, "seed": seed, "dtype": resolve_dtype(cfg["run"]["dtype"]),
@@ -223,7 +239,8 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
         "violating": k, "diverged": int(div.sum()), "violation_fraction": k / N if N else None,
         "confidence": CONFIDENCE, "violation_probability_upper_95": violation_upper_bound(k, N, CONFIDENCE),
         "bound_method": "one-sided Clopper-Pearson: the 0.95 quantile of Beta(violating + 1, n - violating)",
-        "min_margin": {q: float(np.quantile(mm, p)) for q, p in MARGIN_QUANTILES},
+        # quantiles that are values of the sample (no interpolation: a diverged row's -inf stays -inf)
+        "min_margin": {q: float(np.quantile(mm, p, method="inverted_cdf")) for q, p in MARGIN_QUANTILES},
         "violations_follow": violation_split(table, inputs, viol) if k else [],
         "e0_inside_initial_bounds": doc.get("e0_inside_initial_bounds"),
     }
@@ -245,10 +262,9 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
                             "horizon_s": float(reference["tuning"]["horizon"])}
         cert["tracking_ratio"] = own / base if base > 0 else None
     if recheck:
-        order = np.argsort(mm, kind="stable")
+        near = np.argsort(np.where(np.isfinite(mm), np.abs(mm), np.inf), kind="stable")[:recheck]
         idx = np.asarray(table.column("index").to_numpy(), np.int64)
-        pick = list(dict.fromkeys(idx[viol].tolist()[:recheck] + idx[order[:10]].tolist()))[:max(recheck, 10)]
-        cert["precision"] = precision_check(cfg, name, table, seed, np.asarray(pick, np.int64))
+        cert["precision"] = precision_check(cfg, name, table, seed, np.sort(idx[near]), out)
     cert["statement"] = statement(cert)
     cert["wall_s"] = time.perf_counter() - t0
     atomic_write_json(cpath, cert)
@@ -258,12 +274,30 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
 def statement(cert: dict) -> str:
     """The certificate in one sentence."""
     return (f"Over {cert['n']} rollouts drawn from the [sweep] distributions of {cert['config']} (seed "
-            f"{cert['seed']}, {cert['dtype']}), {cert['violating']} left a prescribed bound and {cert['diverged']} "
-            f"diverged: P(violation) <= {cert['violation_probability_upper_95']:.3g} at 95 % confidence "
-            f"(one-sided Clopper-Pearson), for that distribution only.")
+            f"{cert['seed']}, {cert['dtype']}), {cert['violating']} left a prescribed bound or diverged "
+            f"({cert['diverged']} diverged): P(violation) <= {cert['violation_probability_upper_95']:.3g} at 95 % "
+            f"confidence (one-sided Clopper-Pearson), for that distribution only.")
 
 
 def read_certificate(path) -> dict:
     """A certificate.json (a file or the folder holding it)."""
     p = Path(path)
     return json.loads((p / "certificate.json" if p.is_dir() else p).read_text())
+
+
+def _main(argv) -> None:
+    """`python -m ncptc_jax.tune.certify SWEEP_DIR ROWS.json OUT.json`: precision_check's
+    child (float64 on from the start): the float64 violation of each row, as a JSON list."""
+    sweep_dir, src, dst = argv
+    job = json.loads(Path(src).read_text())
+    cfg = app_sweep.sweep_config(sweep_dir)
+    man = json.loads((Path(sweep_dir) / "sweep.json").read_text())
+    cfg["run"]["dtype"] = man["dtype"]  # the sweep's, whatever "auto" would give with float64 on
+    v = float64_violations(cfg, job["name"], job["seed"], np.asarray(job["rows"], np.int64), job["chunk"])
+    Path(dst).write_text(json.dumps([bool(x) for x in v]))
+
+
+if __name__ == "__main__":
+    import sys
+
+    _main(sys.argv[1:])

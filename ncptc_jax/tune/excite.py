@@ -64,6 +64,7 @@ from ncptc_jax.app import build
 from ncptc_jax.app import config as config_mod
 from ncptc_jax.app.io import atomic_write_json, atomic_write_text
 from ncptc_jax.laws import learning, references
+from ncptc_jax.models.numbers import finite_or_none
 from ncptc_jax.app.io import to_toml
 
 
@@ -96,9 +97,9 @@ def joint_ranges(cfg):
     n = cfg["n"]
     lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
     if cfg["arm"]["kind"] == "mjcf":
-        from ncptc_jax.models.arm import _model_from
+        from ncptc_jax.models.arm import compile_model
 
-        m, _, _ = _model_from(cfg["arm"]["model"])
+        m, _, _ = compile_model(cfg["arm"]["model"])
         for j in range(m.njnt):
             if m.jnt_limited[j]:
                 d = int(m.jnt_dofadr[j])
@@ -370,9 +371,9 @@ def optimise(cfg, iters: int | None = None, progress: bool = True, history: bool
             "a": a_np.tolist(), "b": b_np.tolist(), "base_freq": ex["base_freq"], "offset": pb.offset.tolist(),
             "objective": ex["objective"], "iters": iters,
             "window": [pb.start * pb.sample_dt, pb.steps * pb.sample_dt], "sample_dt": pb.sample_dt,
-            "before": {"level": float(before[0]), "cond": _num(before[1])},
-            "start": {"level": float(start_aux[0]), "cond": _num(start_aux[1])},
-            "after": {"level": float(aux[0]), "cond": _num(aux[1])},
+            "before": {"level": float(before[0]), "cond": finite_or_none(before[1])},
+            "start": {"level": float(start_aux[0]), "cond": finite_or_none(start_aux[1])},
+            "after": {"level": float(aux[0]), "cond": finite_or_none(aux[1])},
             "limits": {k: np.asarray(v).tolist() for k, v in pb.lim._asdict().items()},
             "check": check_limits(pb, a_np, b_np),
             "tau_peak": torque_peak(pb, ref_after, t_tau).tolist(),
@@ -382,11 +383,6 @@ def optimise(cfg, iters: int | None = None, progress: bool = True, history: bool
             res["levels"] = levels
             res["kept_every_iterate"] = kept
         return res
-
-
-def _num(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 SIGMA_FRACTION = 0.5  # learning.sigma = this x the level reached along the optimised reference
@@ -456,11 +452,14 @@ def excited_raw(cfg, res) -> dict:
 
 def write(cfg, res, out: Path, name: str = "excited.toml") -> Path:
     """Write OUT/excited.toml (a complete config: validated before it is written) and
-    OUT/excitation.json (the report), atomically."""
+    OUT/excitation.json (the report), atomically. Nothing is continued or merged: an
+    earlier excitation.json is removed before the config is written and the new one is
+    written last, so an excitation.json present always belongs to the excited.toml beside it."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     raw = excited_raw(cfg, res)
     config_mod.validate(raw)  # the written config is loadable as it stands
+    (out / "excitation.json").unlink(missing_ok=True)
     head = (f"# written by `ncptc excite` from {cfg.get('_path', '?')}: reference optimised for interval excitation\n"
             f"# excitation level (lambda_min / mean eigenvalue of D Theta D over the window {res['window']} s): "
             f"{res['before']['level']:.3g} before, {res['after']['level']:.3g} after\n")

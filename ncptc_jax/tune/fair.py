@@ -18,7 +18,8 @@ Fairness, as built here:
 Per controller and gain set the held-out figures are the mean, standard deviation, min and
 max of the per-rollout cost, the number of held-out rollouts with any bound violation and
 the violating steps in all, and the peak torque. Results are written atomically after each
-controller; `resume=True` skips the controllers already in `comparison_tuned.json`.
+controller; `resume=True` keeps the controllers already in `comparison_tuned.json` and
+continues only a comparison of the same key (`compare_tuned`).
 """
 from __future__ import annotations
 
@@ -30,9 +31,12 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from ncptc_jax.app import resume as app_resume
 from ncptc_jax.app.figures import heldout_spread_figure
 from ncptc_jax.app.io import JsonCheckpoint, atomic_write_json, atomic_write_text, to_toml
 from ncptc_jax.tune import loop
+
+DOC_VERSION = 1  # the layout of comparison_tuned.json
 
 
 def _stats(h: dict) -> dict:
@@ -47,13 +51,20 @@ def _stats(h: dict) -> dict:
             "costs": h["costs"]}  # every held-out rollout (the figure's dots)
 
 
+def tuning_config(cfg, name):
+    """The config `name` is tuned with: controller.name, and CMA-ES alone in the scalar map
+    (tuning.methods = ['cma_es'], per_joint false, a scalar Gamma, k tuned)."""
+    c = copy.deepcopy(cfg)
+    c["controller"]["name"] = name
+    c["tuning"] = dict(c["tuning"], methods=["cma_es"], per_joint=False, gamma="scalar", tune_k=True)
+    return c
+
+
 def tune_one(cfg, name, budget, ckpt, progress=None):
     """CMA-ES tuning of controller `name` with `budget` training rollouts (loop.run_tuning
     with tuning.methods = ['cma_es'], checkpointed in the file `ckpt`); returns its entry
     of comparison_tuned.json and the tuned config (a TOML dict)."""
-    c = copy.deepcopy(cfg)
-    c["controller"]["name"] = name
-    c["tuning"] = dict(c["tuning"], methods=["cma_es"], per_joint=False, gamma="scalar", tune_k=True)
+    c = tuning_config(cfg, name)
     t0 = time.perf_counter()
     res = loop.run_tuning(c, checkpoint=JsonCheckpoint(ckpt), resume=True, progress=progress, budget=budget)
     wall = time.perf_counter() - t0
@@ -97,23 +108,43 @@ def compare_tuned(cfg, out: Path, budget: float | None = None, names=None, resum
     """Tune every controller of `names` (default controller.compare) with `budget` training
     rollouts each (default tuning.budget) and write OUT/comparison_tuned.json,
     comparison_tuned.md and tuned_<name>.toml; on_done(name, entry) is called after each
-    controller. Returns the results dict."""
+    controller. Returns the results dict.
+
+    resume=True continues the comparison in `out`: the controllers in comparison_tuned.json
+    are kept, a controller's checkpoint_<name>.json is continued. comparison_tuned.json
+    records its key (app.resume.run_key: library version, the config's content hash, the
+    batches' seed and sizes, the budget, the cost weights) and every checkpoint its tune's
+    (loop.resume_key); a file of another key, another version or none is a ConfigError on
+    '--resume' naming each differing item, raised before any controller is tuned. Without
+    resume an earlier comparison in `out` (its json, md, checkpoints, tuned configs) is
+    removed first."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = list(names or cfg["controller"]["compare"])
     tc = cfg["tuning"]
     budget = budget or tc["budget"]
     path = out / "comparison_tuned.json"
-    doc = json.loads(path.read_text()) if resume and path.exists() else {}
-    if doc.get("budget") != budget:
-        doc = {"config": cfg.get("_path"), "budget": budget, "tuner": "cma_es (evosax)", "sigma_init": tc["sigma"],
-               "device": str(jax.devices()[0].device_kind), "controllers": {}}
+    key = app_resume.run_key(cfg, budget)
+    doc = None
+    if resume:
+        doc = json.loads(path.read_text()) if path.exists() else None
+        app_resume.check(doc, key, DOC_VERSION, str(path))
+        for name in names:  # every checkpoint this run would continue, before any tuning
+            ckpt = out / f"checkpoint_{name}.json"
+            if name not in (doc or {}).get("controllers", {}):
+                app_resume.check(JsonCheckpoint(ckpt).load(), loop.resume_key(tuning_config(cfg, name), budget),
+                                 loop.STATE_VERSION, str(ckpt))
+    else:
+        for f in [path, out / "comparison_tuned.md", *out.glob("checkpoint_*.json"), *out.glob("tuned_*.toml")]:
+            f.unlink(missing_ok=True)
+    if doc is None:
+        doc = {"version": DOC_VERSION, "key": key, "config": cfg.get("_path"), "budget": budget,
+               "tuner": "cma_es (evosax)", "sigma_init": tc["sigma"], "device": str(jax.devices()[0].device_kind),
+               "controllers": {}}
     for name in names:
         if name in doc["controllers"]:
             continue
         ckpt = out / f"checkpoint_{name}.json"
-        if not resume and ckpt.exists():
-            ckpt.unlink()
         entry, tuned = tune_one(cfg, name, budget, ckpt)
         doc["controllers"][name] = entry
         atomic_write_text(out / f"tuned_{name}.toml", to_toml(tuned))

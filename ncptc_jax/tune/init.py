@@ -133,12 +133,8 @@ EPS_NOTE = ("RULE: the shipped 1e9 x 10. The least excited direction converges a
             "that direction weakly excited on n-link arms (docs/own-arm.md)")
 
 
-def _sig(x, digits=6):
-    return float(f"{float(x):.{digits - 1}e}") if x != 0 and math.isfinite(x) else float(x)
-
-
 def _vals(xs, digits=6):
-    return [_sig(x, digits) for x in xs]
+    return [excite.round_sig(x, digits) for x in xs]
 
 
 def _toml(value) -> str:
@@ -310,8 +306,8 @@ def _reference(task, rows, base_freq):
     if task == "excitation":
         w = 2 * math.pi * base_freq
         amps = [[r["R"].sine * _scale(r, [r["R"].sine], [w])] for r in rows]
-        ref = {"kind": "sines", "offset": offset, "freq": [_sig(w)], "amp": [_vals(a, 4) for a in amps],
-               "phases": [[_sig(0.5 * i)] for i in range(n)]}
+        ref = {"kind": "sines", "offset": offset, "freq": [excite.round_sig(w, 6)], "amp": [_vals(a, 4) for a in amps],
+               "phases": [[excite.round_sig(0.5 * i, 6)] for i in range(n)]}
         note = ("RULE (excitation): a placeholder, one sine per joint at excite.base_freq (the 'before' of the "
                 "excitation report); `ncptc excite` replaces it by the optimised Fourier series")
         return ref, note
@@ -465,7 +461,8 @@ def _write(doc: _Doc, c: dict, sigma=None, refresh="step"):
     kinds = {r["kind"] for r in rows}
     doc.table("run")
     doc.kv("dt", 0.001, "SHIPPED: 1 kHz control and integration step")
-    doc.kv("horizon", _sig(c["horizon"]), f"RULE: T_f + 0.2 s, T_f = T_s + T_c + T_e = {c['horizon'] - 0.2:g} s (the "
+    doc.kv("horizon", excite.round_sig(c["horizon"], 6),
+           f"RULE: T_f + 0.2 s, T_f = T_s + T_c + T_e = {c['horizon'] - 0.2:g} s (the "
            "identification time bound), so the time every parameter is within 5 % is measured")
     doc.kv("dtype", "float64", "RULE: identifying every base parameter of an n-link arm needs float64 "
            "(docs/identification.md); float32 is faster and tracks as well")

@@ -3,13 +3,16 @@ batch, the same cost and the same budget in forward-rollout equivalents, then ea
 method's best candidate checked on a held-out batch (docs/method.md §13).
 
     result = run_tuning(cfg, checkpoint=ckpt, progress=cb)   # no file is written here
-    write_outputs(out, result)                               # tuning.json, tuned.toml, figures
+    write_tuning(out, result)                                # tuning.json, tuned.toml, figures
 
 `run_tuning` returns the result and calls back: `checkpoint.save(state)` after every unit
 of work (a screening chunk, a gradient iteration, a random-search chunk, a CMA-ES
 generation; the state is JSON), `progress(method, spent, budget, best_train)`. With
 `resume=True` it continues from `checkpoint.load()`: a resumed run gives the same result
-as an uninterrupted one (wall times aside).
+as an uninterrupted one (wall times aside). The checkpoint records the run's key when it
+starts (`resume_key` and the decision variables, state['key']); a checkpoint of another
+key, of another STATE_VERSION or without a key is a ConfigError on '--resume' naming each
+differing item (app/resume.py), raised before anything is compiled.
 
 Budgets are counted in forward-rollout equivalents (FRE, search.py): one training
 rollout is 1, one gradient of the batch is B x grad_fre, where grad_fre is the measured
@@ -32,9 +35,11 @@ import numpy as np
 
 from ncptc_jax.app import build
 from ncptc_jax.app import config
+from ncptc_jax.app import resume as app_resume
 from ncptc_jax.controllers import registry
 from ncptc_jax.laws import learning
 from ncptc_jax.laws import references
+from ncptc_jax.models.numbers import finite_or_none
 from ncptc_jax.sim import rollout
 from ncptc_jax.tune import search
 from ncptc_jax.tune import tuner
@@ -105,15 +110,11 @@ def setup(cfg, name: str | None = None) -> Setup:
                                      f"T_f = T_s + T_c + T_e (NCLPTC with learning.freeze = 'fixed'); {name!r} with "
                                      f"freeze = {cfg['learning']['freeze']!r} has none: set it to 0")
         window_from = Tf - float(cfg[name]["Tc"])
-        every = max(1, steps // tc["window_samples"])
-        while steps % every:
-            every -= 1
+        every = rollout.record_every_for(steps, steps // tc["window_samples"])
         cfg["run"]["record_every"] = every  # the samples the window term averages (tuner.window_error)
     b = build.build(cfg, name)
     spec = spec_from(tc)._replace(window_from=window_from)
-    tmap = tuner.tuning_map(name)
-    if hasattr(tmap, "caps_for"):
-        spec = spec._replace(caps=tmap.caps_for(b.params.gains, spec))
+    spec = spec._replace(caps=tuner.tuning_map(name).caps_for(b.params.gains, spec))
     if not tc["tune_k"]:
         spec = spec._replace(k_fixed=tuple(np.asarray(b.params.gains.smc.k, np.float64).ravel().tolist()))
     if tc["distribution"] == "sweep":
@@ -360,8 +361,8 @@ def _heldout_summary(ev: Evaluators, x, spec) -> dict:
     c, (terms, met) = ev.heldout(x)
     v = np.asarray(met.violations)
     per = np.asarray(tuner.rollout_cost(terms), np.float64)
-    return {"cost": search._fin(c), "terms": {k: search._fin(np.mean(np.asarray(t))) for k, t in terms.items()},
-            "costs": [search._fin(x) for x in per],
+    return {"cost": finite_or_none(c), "terms": {k: finite_or_none(np.mean(np.asarray(t))) for k, t in terms.items()},
+            "costs": [finite_or_none(x) for x in per],
             "ppb_violations": int(v.sum()), "violating_rollouts": int((v > 0).sum()),
             "tau_peak": float(np.nanmax(np.asarray(met.tau_peak))), "diverged_rollouts": int(np.sum(
                 np.asarray(met.nonfinite) > 0))}
@@ -396,10 +397,7 @@ def identification_check(s: Setup, u, every: int = 10) -> dict | None:
             cfg[name]["Tc"] = float(vals["Tc"])
         Tf = entry.time_bound(cfg)
     steps = b.scenario.steps
-    every = max(1, min(every, steps))
-    while steps % every:
-        every -= 1
-    scn = dataclasses.replace(b.scenario, record_every=every)
+    scn = dataclasses.replace(b.scenario, record_every=rollout.record_every_for(steps, every))
     th, t = _recorded(scn, s.spec, name)(u, s.held.params)
     m = b.theta.size
     th = np.asarray(th, np.float64)[..., :m]  # (B, T, m)
@@ -417,28 +415,34 @@ def identification_check(s: Setup, u, every: int = 10) -> dict | None:
     return out
 
 
+def resume_key(cfg, budget: float) -> dict:
+    """What a tune of `cfg` (the config as passed to run_tuning, before `setup`) with
+    `budget` may continue: app.resume.run_key (library version, the config's content hash,
+    tuning.seed / distribution / batch / heldout, the budget, the cost weights) and the
+    controller tuned. run_tuning records it, with the decision variables, as state['key']."""
+    return app_resume.run_key(cfg, budget, controller=cfg["controller"]["name"])
+
+
 def run_tuning(cfg, *, checkpoint: Checkpoint | None = None, resume: bool = False,
                progress: Callable | None = None, budget: float | None = None) -> dict:
     """Tune controller.name's gains with every method of tuning.methods (budget: FRE per
     method, default tuning.budget); returns the result (what tuning.json holds, plus
     `tuned_config`, the TOML dict of the selected gains). See the module docstring."""
     t_start = time.perf_counter()
+    budget = float(budget if budget is not None else cfg["tuning"]["budget"])
+    key = resume_key(cfg, budget)
+    saved = checkpoint.load() if (resume and checkpoint is not None) else None
+    app_resume.check(saved, key, STATE_VERSION, "the checkpoint")  # before anything is built or compiled
     s = setup(cfg)
     tc, b, spec, name = s.cfg["tuning"], s.built, s.spec, s.name
-    budget = float(budget if budget is not None else tc["budget"])
     if budget < tc["batch"]:
         raise config.ConfigError("tuning.budget", f"{budget:g} is below one training batch ({tc['batch']} rollouts)")
     u0 = {k: jnp.asarray(v, b.dtype) for k, v in tuner.init_u(b.params.gains, spec, name).items()}
     flat0, unravel = jax.flatten_util.ravel_pytree(u0)
-    saved = checkpoint.load() if (resume and checkpoint is not None) else None
-    if saved is not None and saved.get("version") != STATE_VERSION:
-        saved = None
     variables = [[k, int(np.size(u0[k]))] for k in sorted(u0)]  # the decision variables and their sizes
-    if saved is not None and saved.get("variables", variables) != variables:
-        raise config.ConfigError("--resume", f"the checkpoint tunes {saved['variables']}, this config {variables} "
-                                 "(tuning.per_joint, tuning.gamma or tuning.tune_k differ): resume with the config "
-                                 "the run started with, or start afresh")
-    state = saved or {"version": STATE_VERSION, "methods": {}}
+    app_resume.check(saved, {"variables": variables}, STATE_VERSION, "the checkpoint",
+                     notes={"variables": "tuning.per_joint, tuning.gamma or tuning.tune_k differ"})
+    state = saved or {"version": STATE_VERSION, "methods": {}, "key": {**key, "variables": variables}}
     state["variables"] = variables
     # with grad_mode = 'auto' a resumed run keeps the gradient mode its calibration chose
     stored = state.get("calibration", {}).get("mode")
@@ -463,7 +467,7 @@ def run_tuning(cfg, *, checkpoint: Checkpoint | None = None, resume: bool = Fals
     save = (lambda: checkpoint.save(state)) if checkpoint is not None else (lambda: None)
     for method in methods_from(tc, budget):
         st = state["methods"].get(method.name)
-        if st is None or st.get("budget") != budget:
+        if st is None:
             st = method.init(prob)
             st["curve"] = [[0.0, 0.0, h0["cost"]]]
             st["best_heldout"] = h0["cost"]
@@ -473,7 +477,7 @@ def run_tuning(cfg, *, checkpoint: Checkpoint | None = None, resume: bool = Fals
             st = method.step(prob, st)
             st["wall_s"] += time.perf_counter() - t
             if st.pop("improved", False):  # held-out cost of the new incumbent (curves only; never selects)
-                st["best_heldout"] = search._fin(ev.heldout(jnp.asarray(st["best_u"], b.dtype))[0])
+                st["best_heldout"] = finite_or_none(ev.heldout(jnp.asarray(st["best_u"], b.dtype))[0])
             st["improved"] = False
             if _point(st)[0] != st["curve"][-1][0]:  # a unit of work that spent nothing adds no point
                 st["curve"].append(_point(st))
@@ -517,7 +521,9 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
                      "mode": ev.plan.mode, "checkpoint_levels": ev.plan.levels, "residual_mb": ev.plan.residual_mb,
                      "surrogate": tc["grad_surrogate"], "surrogate_width": tuner.as_number(tc["surrogate_width"])},
         "cost_weights": {k: getattr(spec, k) for k in ("w_ise", "w_effort", "w_tv", "w_barrier", "w_param",
-                                                        "w_param_window", "w_violation")},
+                                                        "w_param_window", "w_violation", "w_tail", "tail_fraction",
+                                                        "barrier_level")},
+        "distribution": tc["distribution"], "seed": tc["seed"], "batch": tc["batch"], "heldout": tc["heldout"],
         "initial": {"train_cost": state["calibration"]["c0"], "heldout": h0,
                     "gains": tuner.gains_dict(unravel(flat0), spec, name)},
         "methods": methods,
@@ -545,9 +551,26 @@ def _why(ev: Evaluators, cal: dict) -> str:
 
 
 def first_reaching(curve, target) -> float | None:
-    """The FRE at which a curve's best held-out cost first reaches `target` or below
-    (None if it never does)."""
+    """The FRE at which a tuning curve ([[fre, wall_s, best held-out cost], ...]) first
+    reaches `target` or below, a cost within a relative 1e-12 of `target` counting as
+    reaching it (a tie up to rounding: the target is usually another curve's final value);
+    None if it never does or `target` is None."""
     for fre, _, c in curve:
-        if c is not None and target is not None and c <= target:
+        if c is not None and target is not None and c <= target + 1e-12 * abs(target):
             return float(fre)
     return None
+
+
+def write_tuning(out, result: dict, title: str = "") -> None:
+    """A tune's outputs in the folder `out`: tuned.toml (result['tuned_config']),
+    figures/tuning_curves.png, and tuning.json (the rest of the result; written last, so
+    that its presence marks a complete run)."""
+    from pathlib import Path
+
+    from ncptc_jax.app.figures import tuning_curves_figure
+    from ncptc_jax.app.io import atomic_write_json, atomic_write_text, to_toml
+
+    out = Path(out)
+    atomic_write_text(out / "tuned.toml", to_toml(result["tuned_config"]))
+    tuning_curves_figure(result["curves"], out / "figures" / "tuning_curves.png", title=title)
+    atomic_write_json(out / "tuning.json", {k: v for k, v in result.items() if k != "tuned_config"})

@@ -44,10 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-
-def _fin(x):
-    x = float(x)
-    return x if math.isfinite(x) else None
+from ncptc_jax.models.numbers import finite_or_none
 
 
 def _inf(x):
@@ -90,7 +87,7 @@ class Problem:
 
 def _base_state(prob: Problem, budget: float) -> dict:
     return {"budget": float(budget), "spent": 0.0, "wall_s": 0.0, "rollouts": 0, "best_u": prob.flat0.tolist(),
-            "best_train": _fin(prob.c0), "improved": True, "curve": []}
+            "best_train": finite_or_none(prob.c0), "improved": True, "curve": []}
 
 
 def _offer(st: dict, X, costs) -> None:
@@ -276,7 +273,7 @@ class GradientSearch:
             hi = min(len(X), lo + self.chunk)
             cs = np.asarray(prob.train_cost(X[lo:hi]), np.float64)
             _offer(st, X[lo:hi], cs)
-            st["screen_c"] += [_fin(c) for c in cs]
+            st["screen_c"] += [finite_or_none(c) for c in cs]
             _charge(st, (hi - lo) * prob.batch, (hi - lo) * prob.batch)
             if hi >= len(X):
                 st["phase"] = "plan"
@@ -308,8 +305,8 @@ class GradientSearch:
         os_ = opt.vinit(jnp.asarray(U, prob.dtype))
         st.update(phase="descend", schedule=sched, U=U.tolist(), start_ids=order.tolist(),
                   opt=[np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(os_)],
-                  last_c=[_fin(x) for x in c[order]], it=0, used=sorted(used | {int(i) for i in order}),
-                  descents=st.get("descents", 0) + 1, desc_best=_fin(np.min(c[order])), stall=0)
+                  last_c=[finite_or_none(x) for x in c[order]], it=0, used=sorted(used | {int(i) for i in order}),
+                  descents=st.get("descents", 0) + 1, desc_best=finite_or_none(np.min(c[order])), stall=0)
         return st
 
     @staticmethod
@@ -352,13 +349,14 @@ class GradientSearch:
         upd, os_ = opt.vupdate(jnp.asarray(G, prob.dtype), os_, jnp.asarray(U, prob.dtype))
         U = U + np.asarray(upd, np.float64)
         evaluate = self._evaluates(sched, it)
-        row = {"it": it, "descent": st.get("descents", 1), "starts": st["start_ids"], "surrogate": [_fin(v) for v in V]}
+        row = {"it": it, "descent": st.get("descents", 1), "starts": st["start_ids"],
+               "surrogate": [finite_or_none(v) for v in V]}
         if prob.stages > 1:
             row["stage"] = stage
         if evaluate:  # the new iterates' training costs (the controller as configured)
             cs = np.asarray(prob.train_cost(U), np.float64)
             _offer(st, U, cs)
-            st["last_c"] = [_fin(c) for c in cs]
+            st["last_c"] = [finite_or_none(c) for c in cs]
             row["train_after"] = st["last_c"]
         st.setdefault("trace", []).append(row)
         _charge(st, self._iter_cost(prob, M, evaluate), M * prob.batch * (2 if evaluate else 1))
@@ -370,6 +368,3 @@ class GradientSearch:
                 row["restart"] = True
                 st["phase"] = "plan"  # a new descent from the best unused start
         return st
-
-
-METHODS = {"gradient": GradientSearch, "random": RandomSearch, "cma_es": CMAES}

@@ -103,10 +103,9 @@ class Batch(NamedTuple):
     payload: jax.Array
 
 
-def tuning_map(name: str):
-    """The tuning map of controller `name`, from its registry entry (init_u, constrained,
-    apply, margins, write_config; registry.MultiplierTuning or NCLPTC's
-    PredefinedTimeTuning)."""
+def tuning_map(name: str) -> registry.TuningMap:
+    """The tuning map of controller `name`, from its registry entry (a registry.TuningMap:
+    registry.MultiplierTuning or NCLPTC's PredefinedTimeTuning)."""
     return registry.get(name).tuning
 
 
@@ -323,10 +322,10 @@ class GradientPlan(NamedTuple):
 
 def step_residual_bytes(scn: rollout.Scenario, params) -> int:
     """Bytes of the residuals reverse mode keeps for one control step of one rollout (the
-    linearisation of rollout._step at its initial carry, shapes only: nothing is run), and
+    linearisation of rollout.control_step at its initial carry, shapes only: nothing is run), and
     of its carry."""
     c0 = jax.eval_shape(lambda p: rollout.init_carry(scn, p), params)
-    step = lambda p, c: rollout._step(scn, p, c)[0]
+    step = lambda p, c: rollout.control_step(scn, p, c)[0]
 
     def res(p):
         c = rollout.init_carry(scn, p)
