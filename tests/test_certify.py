@@ -77,6 +77,23 @@ def test_a_certificate_refuses_the_seed_the_tune_drew_from(tmp_path, capsys):
         certify.check_seed(validate(tuned), 11)
 
 
+def test_a_sweep_tune_refuses_an_empty_distribution_and_tuned_gain_multipliers():
+    raw_empty = {"e0": "fixed"}
+    cfg = _cfg(tuning={"distribution": "sweep"})
+    empty = copy.deepcopy(cfg["_raw"])
+    empty["sweep"] = raw_empty
+    c2 = validate(empty)
+    c2["_raw"] = empty
+    with pytest.raises(ConfigError, match="tuning.distribution"):
+        loop.setup(c2)
+    gains = copy.deepcopy(cfg["_raw"])
+    gains["sweep"]["gains"] = {"nclptc": {"smc.k": [0.8, 1.25]}}
+    c3 = validate(gains)
+    c3["_raw"] = gains
+    with pytest.raises(ConfigError, match="sweep.gains.nclptc"):
+        loop.setup(c3)
+
+
 def test_bad_objective_fields_are_config_errors_before_compilation(tmp_path, capsys):
     for field, value, msg in (("w_tail", -1.0, "tuning.w_tail"), ("tail_fraction", 0.0, "tuning.tail_fraction"),
                               ("tail_fraction", 1.5, "tuning.tail_fraction"), ("distribution", "box", "tuning.distribution"),
@@ -89,20 +106,25 @@ def test_bad_objective_fields_are_config_errors_before_compilation(tmp_path, cap
         loop.setup(_cfg(tuning={"tune_K_r": True}), "ftsmc")
 
 
-def test_sweep_drawn_batches_are_the_sweeps_rows():
+def test_sweep_drawn_batches_are_the_sweeps_rows(tmp_path):
+    """The tuner's rows are the rows `ncptc sweep --seed tuning.seed` writes: the batch's
+    initial errors, payloads and fault inputs against the sweep table's input columns."""
     cfg = _cfg(tuning={"distribution": "sweep", "seed": 9, "batch": 3, "heldout": 2})
     s = loop.setup(cfg)
-    plan = app_sweep.make_plan(s.cfg, "nclptc")
-    root = jax.random.PRNGKey(9)
+    app_sweep.run_sweep(cfg, tmp_path / "sw", n=5, chunk=5, seed=9, progress=False, figures=False)
+    from ncptc_jax.app import sweep_io
+
+    t = sweep_io.read_table(tmp_path / "sw")
+    col = lambda c: np.asarray(t.column(c).to_numpy(), np.float64)
+    q_d0 = np.asarray(s.built.params.q0) - np.asarray(cfg["initial"]["e0"])  # q0 = q_d(0) + e0
     for batch, rows in ((s.train, range(0, 3)), (s.held, range(3, 5))):
         for i, k in enumerate(rows):
-            inputs, p = sim_sweep.row_params(plan.spec, plan.base, root, k)
-            got = jax.tree_util.tree_map(lambda x: x[i], batch.params)
-            for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(p)):
-                if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
-                    a, b = jax.random.key_data(a), jax.random.key_data(b)
-                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-            np.testing.assert_allclose(np.asarray(batch.theta[i]), float(inputs["payload"]) * np.asarray(s.built.theta),
+            for j in range(2):
+                assert float(batch.params.q0[i, j]) - q_d0[j] == pytest.approx(col(f"e0_{j}")[k], abs=1e-6)
+                for f in ("d_amp", "d_freq", "noise_q", "noise_qd"):
+                    assert float(getattr(batch.params.faults, f)[i, j]) == pytest.approx(col(f"{f}_{j}")[k], rel=1e-6)
+            assert float(batch.payload[i]) == pytest.approx(col("payload")[k], rel=1e-6)
+            np.testing.assert_allclose(np.asarray(batch.theta[i]), col("payload")[k] * np.asarray(s.built.theta),
                                        rtol=1e-6)
     # the rows differ in what the distribution draws: noise, disturbance, payload
     assert len({float(x) for x in np.asarray(s.train.payload)}) == 3
@@ -118,8 +140,19 @@ def test_tail_term_is_the_cvar_of_the_barrier():
     assert set(np.flatnonzero(shares)) == set(worst)
     assert shares.mean() == pytest.approx(2.0 * b[worst].mean(), rel=1e-6)
     assert np.all(np.asarray(tuner.tail_terms(m, spec._replace(w_tail=0.0))) == 0)
-    # a diverged rollout (no margin) is the worst
-    assert np.asarray(tuner.tail_terms(m.at[3].set(jnp.nan), spec))[3] != 0
+    # a diverged rollout (no margin) ranks worst: it is selected, its share not finite
+    sh = np.asarray(tuner.tail_terms(m.at[3].set(jnp.nan), spec))
+    assert np.isnan(sh[3]) and np.count_nonzero(sh[np.arange(8) != 3]) == 1
+
+
+def test_a_method_whose_best_diverges_on_the_held_out_batch_is_not_selected():
+    h = lambda c, d=0: {"cost": c, "diverged_rollouts": d}
+    methods = {"gradient": {"train_cost": 2.0, "heldout": h(2.1)}, "cma_es": {"train_cost": 1.0, "heldout": h(None, 2)},
+               "random": {"train_cost": 1.5, "heldout": h(1.6, 1)}}
+    assert loop.select_method(methods, "best") == "gradient"
+    assert loop.select_method(methods, "gradient") == "gradient"
+    methods["gradient"]["heldout"] = h(None, 1)  # none kept every rollout finite: the lowest training cost
+    assert loop.select_method(methods, "best") == "cma_es"
 
 
 def test_robust_objective_gradient_matches_central_differences():

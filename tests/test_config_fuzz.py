@@ -252,19 +252,23 @@ def test_remedy_configs_validate_with_the_shipped_sweep_and_build_their_sweep(tm
     doc = (ROOT / "docs" / "robustness.md").read_text()
     assert all(r.removesuffix(".toml") in doc for r in REMEDIES)
     sweep = read_raw(ROOT / "configs" / "case1_regulation.toml")["sweep"]
+    built = []
     for i, rel in enumerate(REMEDIES):
         raw = read_raw(ROOT / "configs" / rel)
         raw["sweep"] = copy.deepcopy(sweep)
         if raw["arm"].get("kind", "two_link") != "two_link" or len(raw["initial"]["e0"]) != 2:
             continue  # the Case 1 table is for the 2-link arm
         rc, err = _validate(tmp_path, i, raw, capsys)
+        assert rc in (0, 2), (rel, err)
         if rc == 2:
             assert ERROR_LINE.match(err.splitlines()[-1]), (rel, err)
             continue
-        assert rc == 0, (rel, err)
         cfg = load(tmp_path / f"case{i}.toml")
         plan = app_sweep.make_plan(cfg, "nclptc")
         assert plan.spec.nominal is not None, rel
+        built.append(rel)
+    # the two-link remedies (the window never frozen among them) all combine with the table
+    assert len(built) >= 4 and any("robust" in r for r in built), built
 
 
 def test_a_nominal_sweep_builds_where_a_gain_is_infinite():

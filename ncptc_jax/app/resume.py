@@ -25,6 +25,7 @@ def run_key(cfg, budget, **items) -> dict:
     values:
 
       library_version   app.sweep.library_version()
+      stream_layout     sim.sweep.STREAM_LAYOUT (the rows' random streams)
       config_sha256     app.sweep.config_sha256(cfg): the config as loaded (cfg['_raw']: the
                         file with its base and overrides, a model file by its content), not
                         the changes a command makes to the validated dict in memory (the
@@ -36,7 +37,10 @@ def run_key(cfg, budget, **items) -> dict:
       **items           the command's own (controller, ...)
     """
     tc = cfg["tuning"]
-    key = {"library_version": _sweep.library_version(), "config_sha256": _sweep.config_sha256(cfg)}
+    from ncptc_jax.sim.sweep import STREAM_LAYOUT
+
+    key = {"library_version": _sweep.library_version(), "config_sha256": _sweep.config_sha256(cfg),
+           "stream_layout": STREAM_LAYOUT}
     key.update({f"tuning.{k}": tc[k] for k in STREAM_FIELDS})
     key["budget"] = float(budget)
     key.update({f"tuning.{k}": float(tc[k]) for k in sorted(tc) if k.startswith("w_") or k in COST_SHAPE})

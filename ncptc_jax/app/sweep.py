@@ -36,8 +36,8 @@ from ncptc_jax.app.config import ConfigError
 
 # what a resume must match (run_sweep): the study (config content, rows, seed, controllers,
 # dtype, library version) and the layout that cut it into chunks
-MANIFEST_KEYS = ("config_sha256", "library_version", "n", "seed", "chunk", "device_batch", "controllers", "processes",
-                 "devices", "dtype")
+MANIFEST_KEYS = ("config_sha256", "library_version", "stream_layout", "n", "seed", "chunk", "device_batch",
+                 "controllers", "processes", "devices", "dtype")
 
 
 # ----------------------------------------------------------------------------- processes
@@ -61,7 +61,7 @@ def init_distributed(coordinator: str | None = None, num_processes: int | None =
         jax.distributed.initialize()
 
 
-def _barrier(name: str) -> None:
+def barrier(name: str) -> None:
     import jax
 
     if jax.process_count() > 1:
@@ -375,7 +375,10 @@ def _manifest(cfg, n, seed, B, S, controllers, out) -> dict:
     rel = None
     if f is not None and f.is_file():
         rel = Path(os.path.relpath(f.resolve(), Path(out).resolve())).as_posix()
+    from ncptc_jax.sim.sweep import STREAM_LAYOUT
+
     return {"config": cfg.get("_path"), "config_sha256": config_sha256(cfg), "library_version": library_version(),
+            "stream_layout": STREAM_LAYOUT,
             "n": int(n), "seed": int(seed), "chunk": int(B), "device_batch": int(S), "controllers": list(controllers),
             "processes": jax.process_count(), "devices": jax.device_count(),
             "dtype": resolve_dtype(cfg["run"]["dtype"]), "config_raw": portable_raw(cfg), "model_from_sweep": rel}
@@ -427,7 +430,7 @@ def run_sweep(cfg, out, n: int | None = None, chunk: int | None = None, seed: in
                           "continue; rerun without --resume")
     elif not resume:
         sweep_io.clear(out, pid)
-    _barrier("ncptc-sweep-cleared")
+    barrier("ncptc-sweep-cleared")
     if pid == 0:
         atomic_write_json(mpath, man)
 
@@ -475,9 +478,9 @@ def run_sweep(cfg, out, n: int | None = None, chunk: int | None = None, seed: in
     finally:
         if bar is not None:
             bar.close()
-    _barrier("ncptc-sweep-chunks")
+    barrier("ncptc-sweep-chunks")
     sweep_io.write_table(out, names, chunks, pid, P_, sch)
-    _barrier("ncptc-sweep-tables")
+    barrier("ncptc-sweep-tables")
     doc = {}
     if pid == 0:
         table = sweep_io.read_table(out)
@@ -492,7 +495,7 @@ def run_sweep(cfg, out, n: int | None = None, chunk: int | None = None, seed: in
             worst = {pl.name: worst_runs(pl, table, sw["worst"], seed) for pl in plans} if sw["worst"] else None
             sweep_io.sweep_figures(table, spec0.n, out / "figures", worst, title=f"{cfg.get('_path')}, N = {n}")
         sweep_io.write_summary(out, doc)
-    _barrier("ncptc-sweep-done")
+    barrier("ncptc-sweep-done")
     return doc
 
 

@@ -112,7 +112,9 @@ class Scenario:
     """Static structure of a rollout.
 
     steps: total control steps; record_every: keep one sample every this many steps
-    (steps must be a multiple); delay: control-loop delay in whole steps (static).
+    (steps must be a multiple); delay: control-loop delay in whole steps (static);
+    noise_dtype: the dtype the measurement noise is drawn in before it is cast to the run's
+    (None: the run's), so that a run in another precision can see the same noise samples.
     Compared and hashed by content (plant, controller and arm are too), so two builds of
     the same structure share one compiled executable (`make_rollout`'s cache, jit's
     static arguments); the numbers of a run are never part of it (RolloutParams).
@@ -124,6 +126,7 @@ class Scenario:
     steps: int
     record_every: int = 1
     delay: int = 0
+    noise_dtype: str | None = None
 
 
 def record_every_for(steps: int, at_most: int) -> int:
@@ -199,8 +202,9 @@ def control_step(scn: Scenario, p: RolloutParams, c: _Carry):
     plant, ctrl, dt = scn.plant, scn.controller, scn.dt
     q, qd = plant.observe(c.plant)
     key, kq, kv = jax.random.split(c.key, 3)
-    qm = q + p.faults.noise_q * jax.random.normal(kq, q.shape, q.dtype)
-    qdm = qd + p.faults.noise_qd * jax.random.normal(kv, qd.shape, qd.dtype)
+    nd = scn.noise_dtype or q.dtype
+    qm = q + p.faults.noise_q * jax.random.normal(kq, q.shape, nd).astype(q.dtype)
+    qdm = qd + p.faults.noise_qd * jax.random.normal(kv, qd.shape, nd).astype(qd.dtype)
     tau_c, ctrl_state, info = ctrl.step(p.gains, c.ctrl, c.t, qm, qdm, p.ref)
     if scn.delay > 0:
         tau_app = c.delay_buf[0]

@@ -51,6 +51,11 @@ from ncptc_jax.sim import rollout
 FAULT_INPUTS = ("d_amp", "d_freq", "d_phase", "d_bias", "noise_q", "noise_qd")
 
 
+# the version of the layout of a row's random streams (what `sample` draws from which key); a
+# change of it changes every row, so a sweep or tune of another layout cannot be resumed
+STREAM_LAYOUT = 2
+
+
 def stream_id(name: str) -> int:
     """The fold_in id of input `name`'s stream: a CRC of the name (below 2^30), so that a
     row's draw of one input does not depend on which other inputs exist or their order."""

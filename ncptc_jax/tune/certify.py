@@ -34,6 +34,7 @@ out of [sweep] is held at its configured value in every rollout (docs/certify.md
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import time
@@ -44,7 +45,7 @@ import numpy as np
 from ncptc_jax.app import sweep as app_sweep
 from ncptc_jax.app import sweep_io
 from ncptc_jax.app.config import ConfigError
-from ncptc_jax.app.io import atomic_write_json
+from ncptc_jax.app.io import atomic_write_json, jsonable
 
 CERTIFICATE_VERSION = 1
 CONFIDENCE = 0.95
@@ -113,6 +114,10 @@ def with_gains_of(ref, cfg, name: str) -> dict:
     joint counts differ)."""
     if int(ref["n"]) != int(cfg["n"]):
         raise ConfigError("--reference", f"the reference has {ref['n']} joints, the config {cfg['n']}")
+    key = lambda c: json.dumps(c["arm"], sort_keys=True, default=lambda o: np.asarray(o).tolist())
+    if key(ref) != key(cfg):
+        raise ConfigError("--reference", f"the reference's [arm] ({ref.get('_path')}) is not the config's: a tracking "
+                          "ratio compares gains on one arm")
     out = copy.deepcopy(ref)
     out[name] = copy.deepcopy(cfg[name])
     out["learning"] = copy.deepcopy(cfg["learning"])
@@ -157,9 +162,9 @@ def precision_check(cfg, name: str, table, seed: int, rows: np.ndarray, out=None
 
 
 def float64_violations(cfg, name: str, seed: int, rows: np.ndarray, chunk: int = 64) -> np.ndarray:
-    """(len(rows),) bool: whether each row, its inputs drawn as the sweep drew them (in the
-    config's dtype) and cast to float64, leaves a bound in a float64 rollout. Needs float64
-    on (jax_enable_x64) before anything was traced."""
+    """(len(rows),) bool: whether each row, its inputs and its measurement noise drawn as
+    the sweep drew them (in the config's dtype) and cast to float64, leaves a bound in a
+    float64 rollout. Needs float64 on (jax_enable_x64) before anything was traced."""
     import jax
     import jax.numpy as jnp
 
@@ -171,13 +176,15 @@ def float64_violations(cfg, name: str, seed: int, rows: np.ndarray, chunk: int =
     c64["run"] = dict(c64["run"], dtype="float64")
     plan64 = app_sweep.make_plan(c64, name)  # turns float64 on (app/build.py: setup_dtype)
     root = jax.random.PRNGKey(seed)
+    # the measurement noise drawn as the sweep drew it (in its dtype), then cast
+    scn = dataclasses.replace(plan64.scenario, noise_dtype=str(np.dtype(plan.built.dtype)))
 
     def one(k):
         inputs = sim_sweep.sample(plan.spec, plan.base, root, k)
         inputs = jax.tree_util.tree_map(lambda x: x.astype(jnp.float64), inputs)
         key = jax.random.fold_in(sim_sweep.row_key(root, k), sim_sweep.STREAMS["noise"])
         p = sim_sweep.apply(plan64.spec, plan64.base, inputs, key)
-        return rollout.rollout(plan64.scenario, p).metrics.violations
+        return rollout.rollout(scn, p).metrics.violations
 
     f = jax.jit(jax.vmap(one))
     v64 = []
@@ -192,7 +199,10 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
             controller: str | None = None, resume: bool = False, reference=None, recheck: int = 256,
             progress: bool = True, on_chunk=None) -> dict:
     """Run (resume=True: continue) the certificate of `cfg`'s controller (default
-    controller.name) into the folder `out` and return it (what certificate.json holds).
+    controller.name) into the folder `out` and return it (what certificate.json holds:
+    non-finite numbers as None). With several processes (jax.distributed, as
+    app.sweep.run_sweep) every process runs the sweep and process 0 the summary; the
+    others return {}.
 
     n, seed, chunk: the sweep's (default sweep.n, sweep.seed, sweep.chunk); reference: a
     loaded config whose gains and [tuning] table define `tracking_ratio` (None: no ratio);
@@ -219,6 +229,7 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
     doc = app_sweep.run_sweep(cfg, out, n=n, chunk=chunk, seed=seed, controllers=[name], resume=resume,
                               progress=progress, figures=False, on_chunk=on_chunk)
     if jax.process_index() != 0:
+        app_sweep.barrier("ncptc-certify-done")  # process 0 summarises; every process leaves together
         return {}
     table = sweep_io.read_table(out)
     N = table.num_rows
@@ -267,7 +278,9 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
         cert["precision"] = precision_check(cfg, name, table, seed, np.sort(idx[near]), out)
     cert["statement"] = statement(cert)
     cert["wall_s"] = time.perf_counter() - t0
+    cert = jsonable(cert)  # non-finite numbers as None, as the file holds them
     atomic_write_json(cpath, cert)
+    app_sweep.barrier("ncptc-certify-done")
     return cert
 
 

@@ -12,7 +12,7 @@ generation; the state is JSON), `progress(method, spent, budget, best_train)`. W
 as an uninterrupted one (wall times aside). The checkpoint records the run's key when it
 starts (`resume_key` and the decision variables, state['key']); a checkpoint of another
 key, of another STATE_VERSION or without a key is a ConfigError on '--resume' naming each
-differing item (app/resume.py), raised before anything is compiled.
+differing item (app/resume.py), raised before the tuning programs are compiled.
 
 Budgets are counted in forward-rollout equivalents (FRE, search.py): one training
 rollout is 1, one gradient of the batch is B x grad_fre, where grad_fre is the measured
@@ -141,11 +141,21 @@ def sweep_batches(cfg, name: str, b: build.Built, seed: int, batch: int, heldout
     (`sweep_rows`): each row's inputs (initial error, payload, nominal model, initial
     estimate, disturbance, sensor noise and its key) exactly as sim.sweep.row_params draws
     them from fold_in(PRNGKey(seed), row). theta (B, m): payload x the arm's true
-    parameters, theta_scale their floored scale. cfg: the config as tuned (`setup`)."""
+    parameters, theta_scale their floored scale. cfg: the config as tuned (`setup`).
+    ConfigError where [sweep] samples nothing, or multiplies a gain of the tuned controller
+    (which the tuner sets itself)."""
     from ncptc_jax.app import sweep as app_sweep
     from ncptc_jax.sim import sweep as sim_sweep
 
     plan = app_sweep.make_plan(cfg, name)
+    sp = plan.spec
+    if sp.gains:  # the tuner writes these gains itself: a multiplier would be overwritten or compound
+        raise config.ConfigError(f"sweep.gains.{name}", "tuning.distribution = 'sweep' tunes these gains: leave the "
+                                 "tuned controller's gain multipliers out of [sweep] (or tune with 'spread')")
+    if sp.e0 == "fixed" and all(x is None for x in (sp.payload, sp.nominal, sp.theta_hat0_scale)) \
+            and all(r is None for _, r in sp.faults):
+        raise config.ConfigError("tuning.distribution", "'sweep' needs a [sweep] table that samples something (every "
+                                 "row would be the configured condition): give its ranges, or use 'spread'")
     root = jax.random.PRNGKey(seed)
     rows = jax.jit(jax.vmap(lambda k: sim_sweep.row_params(plan.spec, plan.base, root, k)))
 
@@ -415,6 +425,20 @@ def identification_check(s: Setup, u, every: int = 10) -> dict | None:
     return out
 
 
+def select_method(methods: dict, select: str) -> str:
+    """The method whose gains tuned.toml holds (tuning.select): 'gradient' where it ran;
+    else ('best') the lowest training cost among the methods whose best candidate kept
+    every held-out rollout finite (a finite held-out cost, no diverged rollout), or among
+    all of them where none did. methods: {name: {"train_cost", "heldout": {"cost",
+    "diverged_rollouts"}}} as the report holds them."""
+    if select == "gradient" and "gradient" in methods:
+        return "gradient"
+    finite = lambda m: methods[m]["train_cost"] if methods[m]["train_cost"] is not None else math.inf
+    kept = [m for m in methods if methods[m]["heldout"]["cost"] is not None
+            and not methods[m]["heldout"]["diverged_rollouts"]]
+    return min(kept or methods, key=finite)
+
+
 def resume_key(cfg, budget: float) -> dict:
     """What a tune of `cfg` (the config as passed to run_tuning, before `setup`) with
     `budget` may continue: app.resume.run_key (library version, the config's content hash,
@@ -504,13 +528,7 @@ def _report(s: Setup, ev: Evaluators, state, flat0, unravel, h0, budget, total_s
         for k in ("pop", "gens", "n", "schedule", "start_ids", "descents", "screen_c", "trace"):
             if k in st:
                 methods[mname][k] = st[k]
-    finite = lambda m: methods[m]["train_cost"] if methods[m]["train_cost"] is not None else math.inf
-    if tc["select"] == "gradient" and "gradient" in methods:
-        sel = "gradient"
-    else:  # the lowest training cost among the methods whose best kept every held-out rollout finite
-        kept = [m for m in methods if methods[m]["heldout"]["cost"] is not None
-                and not methods[m]["heldout"]["diverged_rollouts"]]
-        sel = min(kept or methods, key=finite)
+    sel = select_method(methods, tc["select"])
     u_sel = unravel(jnp.asarray(state["methods"][sel]["best_u"], b.dtype))
     h_sel = methods[sel]["heldout"]
     names = [k for k in tuner.tunable(name, spec)]
