@@ -268,3 +268,10 @@ def test_a_tuned_config_keeps_the_sweep_gains_table(tmp_path):
     same(back["sweep"]["gains"], cfg["sweep"]["gains"])
     same(back["_raw"]["sweep"], toml_data(cfg["_raw"]["sweep"]))
     assert "tuning" not in back["_raw"]
+    # and the written config runs (`ncptc run` of it, shortened)
+    from ncptc_jax.app import api
+
+    short = config.load(p, {"run.horizon": 0.05})
+    b, traj, _ = api.simulate(short, "nclptc")
+    met = api.run_metrics(short, b, traj)
+    assert not met["diverged"] and met["ppb_violations"] == 0
