@@ -4,7 +4,7 @@
 # tracking_ratio). Writes OUT/NAME.certificate.json and OUT/NAME.log (the device tool brings back at
 # most 8 files: four cases). Compilation is in the wall time, as a user sees it.
 # usage (from the repository root): benchmarks/gpu_certify.sh WORK OUT CASE [CASE ...]
-#   e.g. the issue's run at 10^6: benchmarks/gpu_certify.sh /tmp/w OUT \
+#   e.g. a run at 10^6: benchmarks/gpu_certify.sh /tmp/w OUT \
 #     case1_robust_cma_es,benchmarks/results/certify/case1_robust_cma_es_tuned_config_cpu2_20261224.toml,1000000,configs/tuning/case1_tracking_reference.toml
 # Its outputs, once run, belong under benchmarks/results/certify/ named by case, card and date (MANIFEST.toml).
 set -u

@@ -186,7 +186,14 @@ def test_robust_objective_gradient_matches_central_differences():
 
 def test_a_killed_and_resumed_certificate_equals_an_uninterrupted_one(tmp_path):
     cfg = _cfg()
-    full = certify.certify(cfg, tmp_path / "full", n=12, chunk=4, seed=2, recheck=3, progress=False)
+    other = _cfg(dtype="float64")
+    other["arm"] = dict(other["arm"], m1=2.0)
+    with pytest.raises(ConfigError, match="--reference"):  # another arm: refused before any rollout
+        certify.certify(cfg, tmp_path / "x", n=4, reference=other, progress=False)
+    assert not (tmp_path / "x").exists()
+    full = certify.certify(cfg, tmp_path / "full", n=12, chunk=4, seed=2, recheck=3, progress=False, reference=cfg)
+    assert full.pop("tracking_ratio") == pytest.approx(1.0, rel=1e-12)  # its own gains against themselves
+    assert full.pop("tracking")["cost"] > 0
 
     class Kill(Exception):
         pass

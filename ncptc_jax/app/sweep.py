@@ -130,8 +130,6 @@ def config_sha256(cfg) -> str:
     return h.hexdigest()
 
 
-content_sha256 = config_sha256
-
 
 def library_version() -> str:
     """The installed ncptc-jax version (where it is not installed, a checkout on sys.path

@@ -25,8 +25,8 @@ and a summary of it, `certificate.json`:
   over the reference's on the reference's nominal held-out batch (its [tuning] table,
   initial-error and payload spreads only, tracking terms: `nominal_tracking_cost`);
 * `precision`: the rows whose smallest margin is closest to 0 re-run in float64 from the same
-  inputs, and how many change status (a bound is stated in the sweep's dtype; rows within
-  rounding of a bound can change status with the precision).
+  inputs and measurement noise, and how many change status (a bound is stated in the sweep's
+  dtype; rows within rounding of a bound can change status with the precision).
 
 What it states is a property of the distribution as written, not of the world: a range left
 out of [sweep] is held at its configured value in every rollout (docs/certify.md).
@@ -210,8 +210,10 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
     (the ones a change of precision can move across a bound), re-run in float64
     (`precision_check`; 0: none). on_chunk:
     as run_sweep's (tests interrupt there). ConfigError before any compilation for a seed
-    that overlaps the tune's rows (`check_seed`), a reference of another arm, or a resume of
-    another study."""
+    that overlaps the tune's rows (`check_seed`) or a reference of another arm; the
+    tracking ratio is computed before the sweep, so a reference whose [tuning] table does
+    not fit fails before the N rollouts; ConfigError before the sweep compiles for a resume
+    of another study (app.sweep.run_sweep)."""
     import jax
 
     from ncptc_jax.app.build import resolve_dtype
@@ -221,7 +223,12 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
     name = controller or cfg["controller"]["name"]
     seed = int(cfg["sweep"]["seed"] if seed is None else seed)
     check_seed(cfg, seed)
-    ref_cfg = None if reference is None else with_gains_of(reference, cfg, name)
+    tracking = None
+    if reference is not None:  # first: a reference that does not fit the config fails before the N rollouts
+        own = nominal_tracking_cost(with_gains_of(reference, cfg, name), name)
+        base = nominal_tracking_cost(reference, reference["controller"]["name"])
+        tracking = {"reference": reference.get("_path"), "cost": own, "reference_cost": base,
+                    "heldout": int(reference["tuning"]["heldout"]), "horizon_s": float(reference["tuning"]["horizon"])}
     out = Path(out)
     cpath = out / "certificate.json"
     if not resume:
@@ -242,7 +249,7 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
     inputs = [c for c in plan.spec.input_columns() if c in table.column_names]
     cert = {
         "certificate_version": CERTIFICATE_VERSION, "library_version": app_sweep.library_version(),
-        "config": cfg.get("_path"), "config_sha256": app_sweep.content_sha256(cfg), "controller": name,
+        "config": cfg.get("_path"), "config_sha256": app_sweep.config_sha256(cfg), "controller": name,
         "distribution": copy.deepcopy((cfg.get("_raw") or {}).get("sweep", {})),
         "n": N, "seed": seed, "dtype": resolve_dtype(cfg["run"]["dtype"]),
         "device": doc.get("device"), "processes": doc.get("processes"), "devices": doc.get("devices"),
@@ -265,13 +272,9 @@ def certify(cfg, out, n: int | None = None, seed: int | None = None, chunk: int 
     if tc.get("distribution") == "sweep":
         cert["tuning"] = {"distribution": "sweep", "seed": int(tc["seed"]),
                           "rows": [0, int(tc["batch"]) + int(tc["heldout"])]}
-    if ref_cfg is not None:
-        own = nominal_tracking_cost(ref_cfg, name)
-        base = nominal_tracking_cost(reference, reference["controller"]["name"])
-        cert["tracking"] = {"reference": reference.get("_path"), "cost": own, "reference_cost": base,
-                            "heldout": int(reference["tuning"]["heldout"]),
-                            "horizon_s": float(reference["tuning"]["horizon"])}
-        cert["tracking_ratio"] = own / base if base > 0 else None
+    if tracking is not None:
+        cert["tracking"] = tracking
+        cert["tracking_ratio"] = tracking["cost"] / tracking["reference_cost"] if tracking["reference_cost"] > 0 else None
     if recheck:
         near = np.argsort(np.where(np.isfinite(mm), np.abs(mm), np.inf), kind="stable")[:recheck]
         idx = np.asarray(table.column("index").to_numpy(), np.int64)
